@@ -96,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sigma", action="store_true", help="also print σ7/σ6 and stage times")
     ap.add_argument("--huber-px", type=float, nargs="+", default=None,
                     help="Huber threshold(s) of the projective BA in pixels (default: "
-                         f"{ProjectiveOptions().huber_px}); several run a continuation")
+                         f"{ProjectiveOptions().loss_scale_px}); several run a continuation")
     ap.add_argument("-v", "--verbose", action="store_true")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
@@ -113,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
             head += ",sigma_ratio,admm_iterations,cover_s,admm_s,cameras_s,triangulation_s,ba_s"
         options = ProjectiveOptions()
         if args.huber_px is not None:
-            options.huber_px = tuple(args.huber_px)
+            options.loss_scale_px = tuple(args.huber_px)
         for k, f in enumerate(args.files):
             data = load_olsson(f)
             if k == 0:

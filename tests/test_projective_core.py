@@ -86,7 +86,7 @@ def test_noisy_scene():
     assert e.mean() < 0.63 and e.mean() < pre.mean_reprojection_error_px
     assert np.allclose(reproj(res, v, t, xy), e, atol=1e-6)
     assert res.ba_final_cost <= res.ba_initial_cost
-    assert [round(st["huber_px"], 6) for st in res.ba_stages] == [0.3, 0.01]
+    assert [round(st["loss_scale_px"], 6) for st in res.ba_stages] == [0.3, 0.01]
     assert all(st["final_cost"] <= st["initial_cost"] for st in res.ba_stages)
 
 

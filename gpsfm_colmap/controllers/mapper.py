@@ -2,8 +2,10 @@
 
 Reads top to bottom like the guide's diagram::
 
-    read database (read-only) -> tracks + view graph
-    -> EFNS F for every usable pair (COLMAP's F where EFNS does not converge)
+    read database (read-only)
+    -> EFNS F for every usable pair (COLMAP's F where EFNS does not converge), and the
+       matches it keeps (those within 3 σ̂ of its F: F is fitted again without the others)
+    -> tracks + view graph from the kept matches
     -> per view-graph component: triplet cover -> ADMM -> projective cameras
        -> triangulation -> projective BA                       (controllers.projective)
     -> self-calibration (metric upgrade)                        (estimators.self_calibration)
@@ -38,6 +40,7 @@ from ..io.model_writer import prepare_output_path, write_models
 from ..log import StageTimer, logger, progress, quiet_pycolmap
 from ..scene.tracks import TrackOptions, Tracks, build_tracks
 from ..scene.view_graph import ViewGraph
+from ..estimators.projective_ba import ProjectiveBAOptions
 from .projective import ProjectiveOptions, projective_reconstruction
 
 
@@ -50,11 +53,19 @@ class MapperOptions:
     #: Re-estimate every pair's F by maximum likelihood (EFNS) before the global stage.
     use_efns: bool = True
     #: Started from COLMAP's F (same optimum as a Taubin start on real data, one step fewer).
-    efns: EFNSOptions = field(default_factory=lambda: EFNSOptions(init="given"))
-    #: The paper-table settings (docs/method.md).  A single 0.3 px BA stage, or a looser
-    #: tolerance, is faster but lost fountain-P11 with 30 % of its pairs removed, or made the
-    #: metric BA of entry-P10 run to its iteration limit.
-    projective: ProjectiveOptions = field(default_factory=ProjectiveOptions)
+    #: Matches farther than 3 σ̂ (the pair's robust noise level, at least 0.5 px) from the ML F
+    #: are dropped, F is re-estimated once without them, and the tracks are built from the rest:
+    #: a matcher's 4 px epipolar band lets through wrong matches on repeated structure, which
+    #: then chain into wrong tracks.
+    efns: EFNSOptions = field(default_factory=lambda: EFNSOptions(
+        init="given", outlier_sigmas=3.0, max_drop_rounds=1))
+    #: Build the tracks from the matches EFNS kept (True) or from all of COLMAP's inliers.
+    tracks_from_efns_inliers: bool = True
+    #: The projective BA with a Cauchy loss (2 px, then 0.5 px) instead of the paper's Huber
+    #: (0.3, 0.01 px): wrong matches that survive the epipolar test (repeated structure) pull
+    #: a Huber BA into a wrong minimum; a redescending loss ignores them (docs/method.md).
+    projective: ProjectiveOptions = field(default_factory=lambda: ProjectiveOptions(
+        loss_scale_px=(2.0, 0.5), ba=ProjectiveBAOptions(loss="cauchy")))
     self_calibration: SelfCalibrationOptions = field(default_factory=SelfCalibrationOptions)
     #: Ceres' relative function tolerance 1e-3: on the Strecha scenes the same rotations (to
     #: 1e-4 degrees) and focal lengths (to 1e-4 relative) as 1e-6, in a quarter of the
@@ -70,7 +81,7 @@ class MapperOptions:
     relocalize_min_fraction: float = 0.25
     #: When self-calibration finds no consistent upgrade, also try this many of its other
     #: candidates (each through a metric BA on the core tracks) and keep the best.
-    max_upgrade_candidates: int = 4
+    max_upgrade_candidates: int = 8
     #: Components with fewer images are not reconstructed (a triplet needs 3).
     min_model_size: int = 3
     #: A model whose camera centres lie on one line (second / first singular value of the
@@ -118,6 +129,8 @@ class MapperOptions:
             (self.read.lock_timeout_s >= 0, "database_lock_timeout must not be negative"),
             (0 <= self.min_centre_spread < 1, "min_centre_spread must be in [0, 1)"),
             (self.core_tracks_per_image >= 0, "core_tracks_per_image must be 0 or more"),
+            (not self.efns.outlier_sigmas or self.efns.outlier_sigmas >= 1,
+             "efns_outlier_sigmas must be 0 or at least 1"),
             (0 <= self.projective.cover.min_collinearity < 10,
              "min_collinearity must be in [0, 10)"),
             (self.projective.admm.max_iterations >= 1, "admm_max_iterations must be at least 1"),
@@ -156,6 +169,8 @@ def _set(obj: Any, path: str, value: Any) -> None:
 _CLI_OPTIONS: list[tuple[str, str, str]] = [
     ("min_num_inliers", "read.min_num_inliers", "pairs with fewer inlier matches are not used"),
     ("use_efns", "use_efns", "re-estimate each pair's F by maximum likelihood (EFNS)"),
+    ("efns_outlier_sigmas", "efns.outlier_sigmas",
+     "EFNS drops matches farther than this many robust sigmas from its F (0: keeps all)"),
     ("min_model_size", "min_model_size", "smallest component (images) to reconstruct"),
     ("min_centre_spread", "min_centre_spread",
      "drop models whose camera centres are collinear (spread below this) unless a focal prior "
@@ -224,10 +239,15 @@ def _focal(cam) -> float:
 def refine_fundamental_matrices(
     data: DatabaseData, options: MapperOptions
 ) -> tuple[dict[int, np.ndarray], dict]:
-    """EFNS for every usable pair: pair_id -> F (x2ᵀ F x1 = 0), and a summary."""
+    """EFNS for every usable pair: pair_id -> F (x2ᵀ F x1 = 0), and a summary.
+
+    The summary's ``inlier_masks`` maps pair_id -> (n_matches,) bool, the matches the
+    estimate kept (all True where EFNS was not used or fell back to COLMAP's F).
+    """
     F = {p.pair_id: p.F for p in data.pairs}
     summary = {"pairs": len(data.pairs), "refined": 0, "fallback": 0, "rms_before": [],
-               "rms_after": []}
+               "rms_after": [], "dropped_matches": 0,
+               "inlier_masks": {p.pair_id: np.ones(p.num_inliers, bool) for p in data.pairs}}
     if not options.use_efns or not data.pairs:
         return F, summary
     x1s = [data.keypoints[p.image_id1][p.matches[:, 0]] for p in data.pairs]
@@ -243,6 +263,9 @@ def refine_fundamental_matrices(
         if info.converged and np.all(np.isfinite(Fk)):
             F[p.pair_id] = Fk
             summary["refined"] += 1
+            if info.inlier_mask is not None and info.inlier_mask.shape == (p.num_inliers,):
+                summary["inlier_masks"][p.pair_id] = info.inlier_mask
+                summary["dropped_matches"] += int((~info.inlier_mask).sum())
         else:
             summary["fallback"] += 1
         summary["rms_after"].append(float(info.rms_px))
@@ -251,7 +274,31 @@ def refine_fundamental_matrices(
     if summary["fallback"]:
         logger.info("EFNS did not converge on %d of %d pairs; COLMAP's F used there",
                     summary["fallback"], len(data.pairs))
+    n_matches = sum(p.num_inliers for p in data.pairs)
+    logger.info("EFNS: %d of %d pairs refined; %d of %d matches (%.1f %%) farther than the "
+                "outlier threshold from their F", summary["refined"], len(data.pairs),
+                summary["dropped_matches"], n_matches,
+                100.0 * summary["dropped_matches"] / max(n_matches, 1))
     return F, summary
+
+
+def pairs_for_tracks(data: DatabaseData, summary: dict, options: MapperOptions) -> list:
+    """The usable pairs with only the matches EFNS kept (pairs left with fewer than
+    ``read.min_num_inliers`` are not used)."""
+    if not options.tracks_from_efns_inliers:
+        return list(data.pairs)
+    out, lost = [], 0
+    for p in data.pairs:
+        mask = summary["inlier_masks"].get(p.pair_id)
+        q = p if mask is None or mask.all() else dataclasses.replace(p, matches=p.matches[mask])
+        if q.num_inliers >= options.read.min_num_inliers:
+            out.append(q)
+        else:
+            lost += 1
+    if lost:
+        logger.info("%d pairs have fewer than %d matches within the EFNS threshold; not used",
+                    lost, options.read.min_num_inliers)
+    return out
 
 
 def select_core_tracks(obs_view: np.ndarray, obs_track: np.ndarray, n_tracks: int,
@@ -560,12 +607,19 @@ def _run_mapper(database_path: str | os.PathLike, options: MapperOptions) -> Map
         raise UserError(f"None of the {data.num_verified_pairs} verified pairs can be used "
                         f"({reasons}).")
 
+    with timer("EFNS fundamental matrices"):
+        F, efns_summary = refine_fundamental_matrices(data, options)
+        pairs = pairs_for_tracks(data, efns_summary, options)
+    if not pairs:
+        raise UserError(f"None of the {len(data.pairs)} usable pairs keeps "
+                        f"{options.read.min_num_inliers} matches that fit its fundamental matrix.")
+
     with timer("tracks and view graph"):
-        tracks = build_tracks(data.keypoints, data.pairs, options.tracks)
-        graph = ViewGraph.from_pairs(data.pairs)
+        tracks = build_tracks(data.keypoints, pairs, options.tracks)
+        graph = ViewGraph.from_pairs(pairs)
         components = graph.components()
     logger.info("%d images, %d usable pairs, %d tracks, %d view-graph component(s): %s",
-                len(data.images), len(data.pairs), tracks.n_tracks, len(components),
+                len(data.images), len(pairs), tracks.n_tracks, len(components),
                 " ".join(str(c.size) for c in components))
     in_graph = set(graph.image_ids.tolist())
     unplaced: dict[int, str] = {
@@ -581,9 +635,6 @@ def _run_mapper(database_path: str | os.PathLike, options: MapperOptions) -> Map
     if not big:
         raise UserError(f"No view-graph component has {options.min_model_size} or more images; "
                         "this method needs image triplets (match more images).")
-
-    with timer("EFNS fundamental matrices"):
-        F, efns_summary = refine_fundamental_matrices(data, options)
 
     models: list[ModelResult] = []
     tmpdir = tempfile.mkdtemp(prefix="gpsfm_")

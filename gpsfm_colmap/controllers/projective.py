@@ -41,15 +41,16 @@ class ProjectiveOptions:
     triangulation: TriangulationOptions = field(default_factory=TriangulationOptions)
     ba: ProjectiveBAOptions = field(default_factory=ProjectiveBAOptions)
     anisotropy_threshold: float = 0.4   # per-axis normalisation when mean var ratio is below it
-    # Huber threshold(s) of the projective BA in *pixels*, converted to normalised units with
-    # the mean image scale (overrides ba.huber_delta; None keeps ba.huber_delta).  The authors'
+    # Scale(s) of the projective BA's robust loss (``ba.loss``: Huber by default) in *pixels*,
+    # converted to normalised units with the mean image scale (overrides ba.huber_delta; None
+    # keeps ba.huber_delta).  These defaults are the paper's setting.  The authors'
     # Ceres BA runs on pixel residuals with HuberLoss(0.1): nearly an L1 cost, which is why
     # their *mean* errors sit below a least-squares optimum.  A sequence runs one BA per value,
     # each from the last (a continuation): 0.3 px first converges robustly from the initial
     # cameras, 0.01 px then polishes towards the L1 optimum, i.e. the mean error itself.  On
     # the shared Olsson files this gives a lower mean error than one 0.1 px run on every file
     # (docs/method.md) at about the same time.
-    huber_px: float | tuple[float, ...] | None = (0.3, 0.01)
+    loss_scale_px: float | tuple[float, ...] | None = (0.3, 0.01)
     # Run the BA in a frame with one scale for all images (see projective_reconstruction):
     # its cost is then the pixel cost; on the Olsson files it lowers the mean error by 1-2 %.
     ba_shared_scale: bool = True
@@ -83,7 +84,7 @@ class ProjectiveResult:
     ba_info:         the ProjectiveBAInfo of the last BA stage (or None); ba_initial_cost,
                      ba_final_cost, ba_iterations are its values (one Huber threshold, all
                      tracks).
-    ba_stages:       per BA stage: huber_px, n_observations, iterations, initial_cost,
+    ba_stages:       per BA stage: loss_scale_px, n_observations, iterations, initial_cost,
                      final_cost, seconds.
     """
 
@@ -282,8 +283,8 @@ def projective_reconstruction(F_hat: dict[tuple[int, int], np.ndarray],
         mask = track_ok[ot]
         if opt.run_ba and mask.any():
             scale = float(np.exp(np.log(np.abs(N[reg_idx, 0, 0] * N[reg_idx, 1, 1])).mean() / 2))
-            deltas = ([opt.ba.huber_delta] if opt.huber_px is None else
-                      [h * scale for h in np.atleast_1d(opt.huber_px)])
+            deltas = ([opt.ba.huber_delta] if opt.loss_scale_px is None else
+                      [h * scale for h in np.atleast_1d(opt.loss_scale_px)])
             X_ba = np.where(track_ok[:, None], X, 0.0)
             # BA frame: with the per-image N_i a normalised residual is s_i × the pixel one, so
             # the robust cost would weigh image i by s_i (images with spread-out points less).
@@ -318,10 +319,10 @@ def projective_reconstruction(F_hat: dict[tuple[int, int], np.ndarray],
                         sub = np.zeros(n_tracks, bool)
                         sub[ot[stage_mask]] = True
                         X_ba = np.where(sub[:, None], X_ba, X_all)
-                    logger.info("BA stage %d (Huber %.3g px): %d iterations, cost %.4g -> %.4g, "
-                                "%.2f s", k + 1, delta / scale, info.iterations,
+                    logger.info("BA stage %d (%s %.3g px): %d iterations, cost %.4g -> %.4g, "
+                                "%.2f s", k + 1, ba_opt.loss, delta / scale, info.iterations,
                                 info.initial_cost, info.final_cost, info.seconds)
-                    ba_stages.append(dict(huber_px=float(delta / scale),
+                    ba_stages.append(dict(loss_scale_px=float(delta / scale),
                                           n_observations=int(stage_mask.sum()),
                                           iterations=int(info.iterations),
                                           initial_cost=float(info.initial_cost),

@@ -36,6 +36,7 @@ all pairs of the chunk (pays for small pairs: ~3-4x for 120 points; neutral for 
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -101,6 +102,14 @@ class EFNSOptions:
     #: Drop correspondences whose optimally corrected distance sqrt(|x̃1|² + |x̃2|²) exceeds
     #: this (pixels) and re-estimate (at most ``max_drop_rounds`` times). None: keep all.
     outlier_threshold_px: float | None = None
+    #: Per-pair adaptive threshold instead: this many times the pair's robust noise estimate
+    #: σ̂ = 1.4826 · median distance of the first fit (MAD of a one-dimensional residual),
+    #: never below ``outlier_min_px`` and never above ``outlier_threshold_px`` (when set).
+    #: Matches that are wrong but lie inside the matcher's epipolar band (COLMAP: 4 px) are
+    #: then dropped: on Strecha entry-P10 (repeated facade) 3 σ̂ halves the observations that
+    #: no ground-truth camera explains (8.6 % → 3.9 % of the core tracks).  None or 0: off.
+    outlier_sigmas: float | None = None
+    outlier_min_px: float = 0.5
     max_drop_rounds: int = 3
     #: Mark the result as not converged when its Gold-Standard cost is larger than that of
     #: ``F_init`` (only checked when an ``F_init`` is given).
@@ -283,6 +292,20 @@ def optimal_correction(
     return x1 - s * t1[0], x2 - s * t2[0]
 
 
+def sampson_distance(F: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
+    """(K,) first-order geometric distance (pixels) of matches x1 (K, 2) ↔ x2 (K, 2) to
+    ``x2ᵀ F x1 = 0``."""
+    X1 = np.c_[x1, np.ones(len(x1))]
+    X2 = np.c_[x2, np.ones(len(x2))]
+    Fx1 = X1 @ F.T
+    Ftx2 = X2 @ F
+    num = np.abs(np.einsum("ij,ij->i", X2, Fx1))
+    den = np.sqrt(Fx1[:, 0] ** 2 + Fx1[:, 1] ** 2 + Ftx2[:, 0] ** 2 + Ftx2[:, 1] ** 2)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        d = num / den
+    return np.where(np.isfinite(d), d, np.inf)
+
+
 def gold_standard_residuals(F: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
     """Per-correspondence squared distance (px²) to the optimally corrected pair: (N,)."""
     h1, h2 = optimal_correction(F, x1, x2)
@@ -424,13 +447,22 @@ def _efns_inner(
 
 
 def _efns_chunk(
-    x1: np.ndarray, x2: np.ndarray, w: np.ndarray, u0: np.ndarray, opts: EFNSOptions
+    x1: np.ndarray, x2: np.ndarray, w: np.ndarray, u0: np.ndarray, opts: EFNSOptions,
+    xt0: tuple[np.ndarray, np.ndarray] | None = None,
 ) -> dict[str, np.ndarray]:
-    """Full ML (outer loop) on one chunk. x1, x2 (K, N, 2) normalised, w (K, N), u0 (K, 9)."""
+    """Full ML (outer loop) on one chunk. x1, x2 (K, N, 2) normalised, w (K, N), u0 (K, 9).
+
+    ``xt0``: optional start corrections (x̃1, x̃2), each (K, N, 2), e.g. those of a previous fit
+    (the outer loop then starts next to its fixed point); zeros otherwise.
+    """
     K = u0.shape[0]
     u = _normalize_rows(u0)
-    xt1 = np.zeros_like(x1)
-    xt2 = np.zeros_like(x2)
+    if xt0 is None:
+        xt1 = np.zeros_like(x1)
+        xt2 = np.zeros_like(x2)
+    else:
+        xt1 = xt0[0] * w[..., None]
+        xt2 = xt0[1] * w[..., None]
     outer = np.zeros(K, int)
     inner = np.zeros(K, int)
     inner_ok = np.ones(K, bool)
@@ -614,6 +646,26 @@ def efns_fundamental_batch(
     return Fs, infos
 
 
+def _drop_thresholds(dist2: np.ndarray, w: np.ndarray, opts: EFNSOptions) -> np.ndarray:
+    """(K, 1) squared outlier thresholds (normalised units) from the first fit.
+
+    dist2: (K, N) squared correction distances; w: (K, N) weights (0 = padding).
+    """
+    hi = np.inf if opts.outlier_threshold_px is None else opts.outlier_threshold_px / opts.f0
+    if not opts.outlier_sigmas:
+        return np.full((len(dist2), 1), hi**2)
+    d = np.where(w > 0, np.sqrt(dist2), np.inf)
+    n = (w > 0).sum(axis=1)
+    # median over each pair's real points (the padding sorts to the end as +inf)
+    d.sort(axis=1)
+    rows = np.arange(len(d))
+    lo_i, hi_i = np.maximum(n - 1, 0) // 2, np.maximum(n, 1) // 2
+    sigma = 1.4826 * 0.5 * (d[rows, lo_i] + d[rows, hi_i])
+    thr = np.clip(opts.outlier_sigmas * np.where(np.isfinite(sigma), sigma, np.inf),
+                  opts.outlier_min_px / opts.f0, hi)
+    return (thr**2)[:, None]
+
+
 def _solve_chunk(
     ks: np.ndarray,
     norm: list,
@@ -653,14 +705,29 @@ def _solve_chunk(
                 u0[j] = Fn.ravel() / np.linalg.norm(Fn)
     u0 = np.where(np.all(np.isfinite(u0), axis=1, keepdims=True), u0, _ls_init(M))
 
-    res = _efns_chunk(x1, x2, w, u0, opts)
+    dropping = opts.outlier_threshold_px is not None or bool(opts.outlier_sigmas)
+    # With outlier dropping the fits before the last only have to find the outliers: the
+    # one-round (Sampson/FNS) solution does, at a third of the cost of the full ML loop.
+    screen = dataclasses.replace(opts, ml=False) if dropping and opts.ml else opts
+    res = _efns_chunk(x1, x2, w, u0, screen)
     outer, inner = res["outer"].copy(), res["inner"].copy()
+
+    def refit(rows: np.ndarray, o: EFNSOptions) -> None:
+        sub = _efns_chunk(x1[rows], x2[rows], w[rows], res["u"][rows], o,
+                          xt0=(res["xt1"][rows], res["xt2"][rows]))
+        for key in ("u", "ok", "inner_ok", "xt1", "xt2"):
+            res[key][rows] = sub[key]
+        outer[rows] += sub["outer"]
+        inner[rows] += sub["inner"]
+
     n_drop_rounds = 0
-    if opts.outlier_threshold_px is not None:
-        thr2 = (opts.outlier_threshold_px / opts.f0) ** 2
+    if dropping:
+        thr2 = None
         while n_drop_rounds < opts.max_drop_rounds:
             t1, t2 = _optimal_correction_n(res["u"], x1, x2, res["xt1"], res["xt2"])
             dist2 = np.sum(t1 * t1 + t2 * t2, axis=-1)
+            if thr2 is None:   # the thresholds come from the first fit and stay fixed
+                thr2 = _drop_thresholds(dist2, w, opts)
             bad = (dist2 > thr2) & (w > 0)
             # never drop below the minimum number of points
             enough = (w > 0).sum(1) - bad.sum(1) >= _MIN_POINTS
@@ -669,12 +736,10 @@ def _solve_chunk(
                 break
             w = np.where(bad, 0.0, w)
             n_drop_rounds += 1
-            redo = np.flatnonzero(bad.any(1))
-            sub = _efns_chunk(x1[redo], x2[redo], w[redo], res["u"][redo], opts)
-            for key in ("u", "ok", "inner_ok", "xt1", "xt2"):
-                res[key][redo] = sub[key]
-            outer[redo] += sub["outer"]
-            inner[redo] += sub["inner"]
+            if n_drop_rounds < opts.max_drop_rounds or screen is opts:
+                refit(np.flatnonzero(bad.any(1)), screen)
+        if screen is not opts:   # the ML fit on the kept correspondences
+            refit(np.arange(Kc), opts)
 
     # --- finish: exact rank 2, back to pixels, Gold-Standard cost
     u = res["u"]

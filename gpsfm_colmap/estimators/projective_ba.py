@@ -248,11 +248,18 @@ def _inv_sym3(V: np.ndarray) -> np.ndarray:
 
 
 def _huber(s: np.ndarray, delta: float | np.ndarray, loss: str) -> tuple[np.ndarray, np.ndarray]:
-    """ρ(s) and ρ'(s) of squared residual norms ``s`` (k,); ``delta`` scalar or (k,)."""
+    """ρ(s) and ρ'(s) of squared residual norms ``s`` (k,); ``delta`` scalar or (k,).
+
+    "huber": s inside δ, 2δ√s − δ² outside; "cauchy": δ² log(1 + s/δ²) (Ceres' CauchyLoss,
+    redescending: an outlier's weight falls as δ²/s); "trivial": s.
+    """
     if loss == "trivial":
         return s, np.ones_like(s)
+    if loss == "cauchy":
+        d2 = delta * delta
+        return d2 * np.log1p(s / d2), 1.0 / (1.0 + s / d2)
     if loss != "huber":
-        raise ValueError(f"unknown loss {loss!r} (use 'huber' or 'trivial')")
+        raise ValueError(f"unknown loss {loss!r} (use 'huber', 'cauchy' or 'trivial')")
     d2 = delta * delta
     root = np.sqrt(s)
     inlier = s <= d2

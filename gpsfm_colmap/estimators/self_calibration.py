@@ -83,6 +83,10 @@ class SelfCalibrationOptions:
     #: no consistent metric interpretation (typically a broken projective reconstruction).
     max_residual_rms: float = 0.05
     min_cheirality: float = 0.9
+    #: When no consistent upgrade is found: also offer the unrefined upgrades for these fixed
+    #: focal lengths (multiples of max(width, height), most plausible first; fields of view of
+    #: about 80° to 25°) as alternatives.
+    fallback_focals: tuple[float, ...] = (1.2, 0.85, 1.7, 0.6, 2.4)
 
 
 @dataclass
@@ -606,14 +610,31 @@ def self_calibrate(
         # The other refined candidates, best first, for the caller to rank on the images
         # (e.g. by a metric bundle adjustment on a few tracks).
         alternatives = []
+        seen = [theta]
         for c in sorted(candidates, key=lambda c: c["cost"]):
-            if c is best:
+            # refinements that converged to the same upgrade add nothing
+            if any(np.allclose(c["theta"], th, rtol=1e-4, atol=1e-6) for th in seen):
                 continue
+            seen.append(c["theta"])
             H_c, K_c, R_c, t_c, X_c, *_ = upgrade(c["theta"])
             alternatives.append(SelfCalibrationResult(
                 H=H_c, K=K_c[inv_perm], R=R_c[inv_perm], t=t_c[inv_perm], X=X_c,
                 focal=np.exp(prob.group_log_focal(c["theta"])) * f0_cam,
                 info=dict(method=c["name"], cost=c["cost"], ok=False)))
+        # An inconsistent projective reconstruction (e.g. a near-planar scene, whose projective
+        # frame is poorly fixed by the images) pulls every refinement into one wrong minimum.
+        # Unrefined upgrades for fixed focal lengths span the plausible range instead; the
+        # caller's metric BA then refines the focal length from the images.
+        for g in opt.fallback_focals:
+            p_g = _plane_given_focal(Pc, g)
+            if p_g is None:
+                continue
+            th = prob.initial_theta(p_g, g)
+            H_c, K_c, R_c, t_c, X_c, *_ = upgrade(th)
+            alternatives.append(SelfCalibrationResult(
+                H=H_c, K=K_c[inv_perm], R=R_c[inv_perm], t=t_c[inv_perm], X=X_c,
+                focal=np.exp(prob.group_log_focal(th)) * f0_cam,
+                info=dict(method=f"fixed_focal:{g * f0[0]:.0f}px", ok=False)))
         info["alternatives"] = alternatives
     return SelfCalibrationResult(H=H, K=K[inv_perm], R=R[inv_perm], t=t[inv_perm], X=Xm,
                                  focal=focal, info=info)

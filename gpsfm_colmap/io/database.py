@@ -27,6 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..estimators.efns import sampson_distance
 from ..errors import DatabaseError, UserError
 from ..log import logger
 
@@ -302,20 +303,6 @@ def _read_F(blob: object) -> np.ndarray | None:
     if not isinstance(blob, (bytes, bytearray, memoryview)) or len(blob) != 72:
         return None
     return np.frombuffer(blob, dtype=np.float64).reshape(3, 3).copy()
-
-
-def sampson_distance(F: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
-    """(K,) first-order geometric distance (pixels) of matches x1 (K, 2) ↔ x2 (K, 2) to
-    ``x2ᵀ F x1 = 0``."""
-    X1 = np.c_[x1, np.ones(len(x1))]
-    X2 = np.c_[x2, np.ones(len(x2))]
-    Fx1 = X1 @ F.T
-    Ftx2 = X2 @ F
-    num = np.abs(np.einsum("ij,ij->i", X2, Fx1))
-    den = np.sqrt(Fx1[:, 0] ** 2 + Fx1[:, 1] ** 2 + Ftx2[:, 0] ** 2 + Ftx2[:, 1] ** 2)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        d = num / den
-    return np.where(np.isfinite(d), d, np.inf)
 
 
 def _as_int(value: object) -> int:
