@@ -75,10 +75,23 @@ class MapperOptions:
     #: The projective core runs on each image's this many longest tracks (0: all); every track
     #: is triangulated from the metric cameras afterwards.
     core_tracks_per_image: int = 1000
+    #: After the BA on the core tracks: complete the tracks, then one full BA and filter (True),
+    #: instead of BA, filter, complete, BA, filter (metric_ba.num_rounds = 2).  The same
+    #: rotations and focal lengths on the Strecha scenes with one full BA fewer.
+    metric_single_round: bool = True
+    #: After the metric BA, place the component's images that are not in the model (no
+    #: triplet reached them, or the BA removed them) by absolute pose on the model's points,
+    #: and re-localise weak ones (below).
+    register_images: bool = True
+    #: Inliers an absolute pose needs to place an image.
+    register_min_inliers: int = 30
     #: Re-localise (absolute pose on the other images' points) every image that keeps fewer
     #: than this fraction of the median share of its observations after the metric BA;
     #: 0 turns it off.
     relocalize_min_fraction: float = 0.25
+    #: When no upgrade explains half the core observations, build the projective
+    #: reconstruction once more from every valid triplet (a non-minimal cover).
+    projective_retry: bool = True
     #: When self-calibration finds no consistent upgrade, also try this many of its other
     #: candidates (each through a metric BA on the core tracks) and keep the best.
     max_upgrade_candidates: int = 8
@@ -372,6 +385,79 @@ def relocalize_weak_images(rec, data: DatabaseData, tracks: Tracks, image_ids: n
     return fixed
 
 
+def register_missing_images(rec, image_ids: np.ndarray, database_path: str | None,
+                            options: MetricBAOptions, min_inliers: int = 30) -> list[int]:
+    """Place the component's images that are not in the model; returns the placed ids.
+
+    These are images no triplet reached, or that the metric BA removed.  They are registered
+    as COLMAP's incremental mapper registers its next image
+    (``pycolmap.IncrementalMapper.register_next_image``: 2D-3D matches through the
+    database's correspondence graph, LO-RANSAC absolute pose, refinement, at least
+    ``min_inliers`` inliers and a quarter of the matches), then their observations are
+    triangulated.  ``database_path`` must be a temporary copy (pycolmap opens it read-write).
+    The caller bundle-adjusts afterwards.
+    """
+    import pycolmap
+
+    if database_path is None:
+        return []
+    missing = [int(i) for i in image_ids
+               if not (rec.exists_image(int(i)) and rec.image(int(i)).has_pose)]
+    if not missing or rec.num_reg_images() < 2:
+        return []
+    db = pycolmap.Database.open(str(database_path))
+    try:
+        copts = pycolmap.DatabaseCacheOptions()
+        names = {db.read_image(int(i)).name for i in image_ids if db.exists_image(int(i))}
+        copts.image_names = names
+        old_level = pycolmap.logging.minloglevel
+        if not logger.isEnabledFor(logging.DEBUG):
+            pycolmap.logging.minloglevel = max(old_level, 1)
+        try:
+            cache = pycolmap.DatabaseCache.create(db, copts)
+        finally:
+            pycolmap.logging.minloglevel = old_level
+    finally:
+        db.close()
+    mapper = pycolmap.IncrementalMapper(cache)
+    mapper.begin_reconstruction(rec)   # adds the cache's images and cameras rec lacks
+    mopts = pycolmap.IncrementalMapperOptions()
+    mopts.abs_pose_max_error = options.filter_max_reproj_error
+    mopts.abs_pose_min_num_inliers = min_inliers
+    mopts.filter_max_reproj_error = options.filter_max_reproj_error
+    mopts.filter_min_tri_angle = options.filter_min_tri_angle
+    mopts.random_seed = options.random_seed
+    topt = pycolmap.IncrementalTriangulatorOptions()
+    topt.complete_max_reproj_error = topt.merge_max_reproj_error = options.filter_max_reproj_error
+    topt.min_angle = options.filter_min_tri_angle
+    topt.random_seed = options.random_seed
+    placed = []
+    # several passes: an image placed now may carry the points the next one needs
+    for _ in range(3):
+        progress_made = False
+        for i in missing:
+            if i in placed or not rec.exists_image(i):
+                continue
+            try:
+                ok = mapper.register_next_image(mopts, i)
+            except Exception as e:  # pycolmap raises on images it cannot use
+                logger.debug("image %d: registration failed: %s", i, e)
+                ok = False
+            if ok:
+                n_tri = mapper.triangulate_image(topt, i)
+                logger.info("image %d placed by absolute pose (%d observations, %d new)", i,
+                            rec.image(i).num_points3D, n_tri)
+                placed.append(i)
+                progress_made = True
+        if not progress_made or len(placed) == len(missing):
+            break
+    mapper.end_reconstruction(False)
+    for i in missing:
+        if i not in placed:
+            logger.info("image %d could not be placed by absolute pose either", i)
+    return placed
+
+
 def _metric_cameras(rec, image_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """K (n, 3, 3), R (n, 3, 3), t (n, 3) of ``image_ids`` in a pycolmap reconstruction."""
     K, R, t = [], [], []
@@ -458,97 +544,123 @@ def reconstruct_component(
                               options.core_tracks_per_image)
     core_obs = core[sub.obs_track]
     core_index = np.cumsum(core) - 1
-    with timer("projective reconstruction"):
-        proj = projective_reconstruction(
-            F_hat, weights, obs_view[core_obs], core_index[sub.obs_track[core_obs]],
-            sub.obs_xy[core_obs], n_views=len(image_ids), image_sizes=sizes,
-            options=options.projective,
-        )
-    logger.info("projective reconstruction: %d/%d images, %d of %d tracks, median "
-                "reprojection error %.3f px", int(proj.registered.sum()), len(image_ids),
-                int(core.sum()), sub.n_tracks, float(np.nanmedian(proj.obs_residual_px)))
-    unplaced = {int(image_ids[v]): why for v, why in proj.unplaced.items()}
-    reg = np.flatnonzero(proj.registered)
-    if reg.size < options.min_model_size:
-        for v in range(len(image_ids)):
-            unplaced.setdefault(int(image_ids[v]), "its component could not be reconstructed")
-        logger.warning("component of %d images: only %d placed; no model", len(image_ids),
-                       reg.size)
-        return None
+    # A projective reconstruction that no metric upgrade explains (self-calibration found no
+    # consistent one, and none of its candidates fits half the core observations after a
+    # metric BA) is built again once from every valid triplet of the view graph (a
+    # non-minimal cover: more redundancy in ADMM, a different start for the projective BA).
+    attempts = [options.projective]
+    if options.projective_retry and options.core_tracks_per_image > 0:
+        attempts.append(dataclasses.replace(options.projective, cover=dataclasses.replace(
+            options.projective.cover, minimal=False)))
+    for attempt, projective_options in enumerate(attempts):
+        with timer("projective reconstruction"):
+            proj = projective_reconstruction(
+                F_hat, weights, obs_view[core_obs], core_index[sub.obs_track[core_obs]],
+                sub.obs_xy[core_obs], n_views=len(image_ids), image_sizes=sizes,
+                options=projective_options,
+            )
+        logger.info("projective reconstruction: %d/%d images, %d of %d tracks, median "
+                    "reprojection error %.3f px", int(proj.registered.sum()), len(image_ids),
+                    int(core.sum()), sub.n_tracks, float(np.nanmedian(proj.obs_residual_px)))
+        unplaced = {int(image_ids[v]): why for v, why in proj.unplaced.items()}
+        reg = np.flatnonzero(proj.registered)
+        if reg.size < options.min_model_size:
+            for v in range(len(image_ids)):
+                unplaced.setdefault(int(image_ids[v]), "its component could not be reconstructed")
+            logger.warning("component of %d images: only %d placed; no model", len(image_ids),
+                           reg.size)
+            return None
 
-    # Self-calibration on the registered views.
-    cam_ids = np.array([data.images[int(image_ids[v])].camera_id for v in reg])
-    uniq_cams, cam_index = np.unique(cam_ids, return_inverse=True)
-    pps = np.stack([_principal_point(cams[v]) for v in reg])
-    focal_prior = np.array([
-        _focal(data.cameras[c]) if data.cameras[c].has_prior_focal_length and
-        data.cameras[c].model_known else np.nan for c in uniq_cams
-    ])
-    reg_pos = np.full(len(image_ids), -1)
-    reg_pos[reg] = np.arange(reg.size)
-    core_reg = proj.registered[obs_view[core_obs]]
-    with timer("self-calibration"):
-        sc = self_calibrate(
-            proj.P[reg], proj.X, principal_points=pps, image_sizes=sizes[reg],
-            camera_index=cam_index, focal_prior=focal_prior, options=options.self_calibration,
-            obs_image_index=reg_pos[obs_view[core_obs]][core_reg],
-            obs_point_index=core_index[sub.obs_track[core_obs]][core_reg],
-        )
-    if not sc.info.get("ok", True):
-        logger.warning("self-calibration is unreliable for this component; the metric bundle "
-                       "adjustment may not recover")
+        # Self-calibration on the registered views.
+        cam_ids = np.array([data.images[int(image_ids[v])].camera_id for v in reg])
+        uniq_cams, cam_index = np.unique(cam_ids, return_inverse=True)
+        pps = np.stack([_principal_point(cams[v]) for v in reg])
+        focal_prior = np.array([
+            _focal(data.cameras[c]) if data.cameras[c].has_prior_focal_length and
+            data.cameras[c].model_known else np.nan for c in uniq_cams
+        ])
+        reg_pos = np.full(len(image_ids), -1)
+        reg_pos[reg] = np.arange(reg.size)
+        core_reg = proj.registered[obs_view[core_obs]]
+        with timer("self-calibration"):
+            sc = self_calibrate(
+                proj.P[reg], proj.X, principal_points=pps, image_sizes=sizes[reg],
+                camera_index=cam_index, focal_prior=focal_prior, options=options.self_calibration,
+                obs_image_index=reg_pos[obs_view[core_obs]][core_reg],
+                obs_point_index=core_index[sub.obs_track[core_obs]][core_reg],
+            )
+        if not sc.info.get("ok", True):
+            logger.warning("self-calibration is unreliable for this component; the metric "
+                           "bundle adjustment may not recover")
 
-    # Metric refinement with pycolmap: first the cameras on the core tracks (a tenth of the
-    # points, the same cameras), then every track triangulated from them, then the full BA.
-    with timer("metric bundle adjustment"):
-        keep = proj.registered[obs_view]
-        ov, ot, oxy = reg_pos[obs_view[keep]], sub.obs_track[keep], sub.obs_xy[keep]
-        max_err = options.metric_ba.filter_max_reproj_error * 4
-        K, R, t = sc.K, sc.R, sc.t
-        if options.core_tracks_per_image > 0:
-            in_core = core[ot]
+        # Metric refinement with pycolmap: first the cameras on the core tracks (a tenth of
+        # the points, the same cameras), then every track triangulated from them, then the
+        # full BA.
+        with timer("metric bundle adjustment"):
+            keep = proj.registered[obs_view]
+            ov, ot, oxy = reg_pos[obs_view[keep]], sub.obs_track[keep], sub.obs_xy[keep]
+            max_err = options.metric_ba.filter_max_reproj_error * 4
+            K, R, t = sc.K, sc.R, sc.t
+            if options.core_tracks_per_image > 0:
+                in_core = core[ot]
 
-            def core_ba(K, R, t):
-                """Metric BA on the core tracks; the refined cameras and their inlier count."""
-                X, ok = triangulate_metric(K, R, t, sizes[reg], ov, ot, oxy, sub.n_tracks,
-                                           max_err, obs_mask=in_core)
-                sel = np.flatnonzero(keep)[ok & in_core]
-                rec = build_reconstruction(
-                    data.cameras, data.images, data.keypoints, image_ids[reg], K, R, t, X,
-                    sub.obs_image_id[sel], sub.obs_point2D_idx[sel], sub.obs_track[sel])
-                pre = bundle_adjust(rec, options.metric_ba, refine_extra_params=False)
-                K, R, t = _metric_cameras(rec, image_ids[reg])
-                _, ok = triangulate_metric(K, R, t, sizes[reg], ov, ot, oxy, sub.n_tracks,
-                                           options.metric_ba.filter_max_reproj_error,
-                                           obs_mask=in_core)
-                return K, R, t, int(ok.sum()), pre, rec
+                def core_ba(K, R, t):
+                    """Metric BA on the core tracks: refined cameras, inlier count."""
+                    X, ok = triangulate_metric(K, R, t, sizes[reg], ov, ot, oxy, sub.n_tracks,
+                                               max_err, obs_mask=in_core)
+                    sel = np.flatnonzero(keep)[ok & in_core]
+                    rec = build_reconstruction(
+                        data.cameras, data.images, data.keypoints, image_ids[reg], K, R, t, X,
+                        sub.obs_image_id[sel], sub.obs_point2D_idx[sel], sub.obs_track[sel])
+                    pre = bundle_adjust(rec, options.metric_ba, refine_extra_params=False)
+                    K, R, t = _metric_cameras(rec, image_ids[reg])
+                    _, ok = triangulate_metric(K, R, t, sizes[reg], ov, ot, oxy, sub.n_tracks,
+                                               options.metric_ba.filter_max_reproj_error,
+                                               obs_mask=in_core)
+                    return K, R, t, int(ok.sum()), pre, rec
 
-            # An unreliable upgrade: let the images decide between the candidate upgrades
-            # (the one whose metric BA explains the most core observations).
-            upgrades = [sc] + list(sc.info.get("alternatives", []))[:options.max_upgrade_candidates]
-            best = None
-            for k, cand in enumerate(upgrades):
-                K_c, R_c, t_c, n_in, pre, rec_c = core_ba(cand.K, cand.R, cand.t)
-                if len(upgrades) > 1:
-                    logger.info("upgrade candidate %d (%s): %d of %d core observations within "
-                                "%.0f px after a metric BA", k, cand.info.get("method"), n_in,
-                                int(in_core.sum()), options.metric_ba.filter_max_reproj_error)
-                if best is None or n_in > best[3]:
-                    best = (K_c, R_c, t_c, n_in, pre, rec_c)
-                # More than half the core observations within the filter threshold: a wrong
-                # upgrade explains a few per cent (entry-P10: ≤ 9 % against 61-89 %).
-                if n_in >= 0.5 * in_core.sum():
+                # An unreliable upgrade: let the images decide between the candidate upgrades
+                # (the one whose metric BA explains the most core observations).
+                upgrades = [sc] + list(sc.info.get("alternatives", []))[
+                    :options.max_upgrade_candidates]
+                best = None
+                for k, cand in enumerate(upgrades):
+                    K_c, R_c, t_c, n_in, pre, rec_c = core_ba(cand.K, cand.R, cand.t)
+                    if len(upgrades) > 1:
+                        logger.info("upgrade candidate %d (%s): %d of %d core observations "
+                                    "within %.0f px after a metric BA", k,
+                                    cand.info.get("method"), n_in, int(in_core.sum()),
+                                    options.metric_ba.filter_max_reproj_error)
+                    if best is None or n_in > best[3]:
+                        best = (K_c, R_c, t_c, n_in, pre, rec_c)
+                        # More than half the core observations within the filter threshold: a
+                    # wrong upgrade explains a few per cent (entry-P10: ≤ 9 % against 61-89 %).
+                    if n_in >= 0.5 * in_core.sum():
+                        break
+                K, R, t, _, pre, rec_c = best
+                if len(upgrades) > 1:  # a doubtful start: converge on the core tracks first
+                    pre = bundle_adjust(rec_c, dataclasses.replace(
+                        options.metric_ba, function_tolerance=1e-6, max_num_iterations=200),
+                        refine_extra_params=False)
+                    K, R, t = _metric_cameras(rec_c, image_ids[reg])
+                if best[3] >= 0.5 * in_core.sum() or attempt == len(attempts) - 1:
                     break
-            K, R, t, _, pre, rec_c = best
-            if len(upgrades) > 1:  # from a doubtful start: converge on the core tracks first
-                pre = bundle_adjust(rec_c, dataclasses.replace(
-                    options.metric_ba, function_tolerance=1e-6, max_num_iterations=200),
-                    refine_extra_params=False)
-                K, R, t = _metric_cameras(rec_c, image_ids[reg])
+                logger.warning("no metric upgrade explains half of the core observations (best "
+                               "%d of %d); building the projective reconstruction again from "
+                               "every valid triplet", best[3], int(in_core.sum()))
+            else:
+                break
+    with timer("metric bundle adjustment"):
+        if options.core_tracks_per_image > 0:
             logger.info("metric BA on the core tracks: %d iterations, %.2f s", pre["iterations"],
                         pre["seconds"])
         metric_options = options.metric_ba
-        if options.core_tracks_per_image > 0:  # poses and focal settled: distortion from round 1
+        if options.core_tracks_per_image > 0 and options.metric_single_round:
+            # poses and focal settled on the core tracks: complete the tracks first, then one
+            # BA (distortion included) and a filter
+            metric_options = dataclasses.replace(metric_options, extra_params_from_round=0,
+                                                 triangulate_first=True, num_rounds=1)
+        elif options.core_tracks_per_image > 0:  # distortion from the first round
             metric_options = dataclasses.replace(metric_options, extra_params_from_round=0)
         X, ok = triangulate_metric(K, R, t, sizes[reg], ov, ot, oxy, sub.n_tracks, max_err)
         sel = np.flatnonzero(keep)[ok]
@@ -562,14 +674,27 @@ def reconstruct_component(
             # An image that kept few of its observations has a pose the metric BA could not
             # pull back (a projectively distorted camera, e.g. a near-planar view of a
             # facade): re-localise it on the other images' points, then refine again.
+            # Images no triplet reached, or that the metric BA removed, are placed by absolute
+            # pose on the model's points, as an incremental mapper registers its next image.
             moved = relocalize_weak_images(rec, data, sub, image_ids[reg],
                                            options.relocalize_min_fraction)
-            if moved:  # one more BA + filter round (the tracks were completed already)
-                again = metric_refinement(rec, dataclasses.replace(metric_options, num_rounds=1))
+            added = register_missing_images(
+                rec, image_ids, str(database_copy) if database_copy else None, metric_options,
+                options.register_min_inliers) if options.register_images else []
+            if moved or added:  # complete their tracks, then one more BA + filter round
+                again = metric_refinement(
+                    rec, dataclasses.replace(metric_options, num_rounds=1,
+                                             triangulate_first=True, extra_params_from_round=0),
+                    database_path=str(database_copy) if database_copy else None)
                 info["rounds"] += again["rounds"]
                 info["final"] = again["final"]
-                info["deregistered_image_ids"] += again["deregistered_image_ids"]
+                info["deregistered_image_ids"] = [
+                    i for i in info["deregistered_image_ids"] if i not in added
+                ] + again["deregistered_image_ids"]
                 info["relocalized_image_ids"] = moved
+                info["registered_by_pose_ids"] = added
+                for i in added:
+                    unplaced.pop(int(i), None)
         except ValueError as e:  # nothing left to refine
             logger.warning("component of %d images: metric refinement failed (%s); no model",
                            len(image_ids), e)

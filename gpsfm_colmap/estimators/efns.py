@@ -111,6 +111,10 @@ class EFNSOptions:
     outlier_sigmas: float | None = None
     outlier_min_px: float = 0.5
     max_drop_rounds: int = 3
+    #: Fit each pair on at most this many correspondences (a fixed pseudo-random subset; None
+    #: or 0: all).  With outlier dropping on, every correspondence is then tested against the
+    #: fitted F (Sampson distance, the same threshold) for ``EFNSInfo.inlier_mask``.
+    max_points: int | None = None
     #: Mark the result as not converged when its Gold-Standard cost is larger than that of
     #: ``F_init`` (only checked when an ``F_init`` is given).
     check_against_init: bool = True
@@ -151,8 +155,11 @@ class EFNSInfo:
     #: (too few / non-finite points: the init F or zeros is returned), "non_finite",
     #: "worse_than_init".
     status: str = "ok"
-    #: (N,) bool — correspondences used in the final estimate (False = dropped outlier).
+    #: (N,) bool — correspondences used in the final estimate (False = dropped outlier); with
+    #: ``max_points``: those within ``threshold_px`` of the final F.
     inlier_mask: np.ndarray | None = field(default=None, repr=False)
+    #: The outlier threshold applied to this pair (px), None without outlier dropping.
+    threshold_px: float | None = None
 
 
 # ---------------------------------------------------------------------------------------------
@@ -568,6 +575,7 @@ def efns_fundamental_batch(
         raise ValueError("F_inits must have one entry per pair")
     Fs = np.zeros((K, 3, 3))
     infos = [EFNSInfo() for _ in range(K)]
+    subsets: dict[int, np.ndarray] = {}   # pair -> the fitted correspondences (max_points)
 
     # --- validate, normalise
     norm: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None] = []
@@ -581,6 +589,11 @@ def efns_fundamental_batch(
         Fgiven.append(Fi)
         if Fi is not None:
             Fs[k] = Fi / np.linalg.norm(Fi)
+        if opts.max_points and len(x1) > opts.max_points and len(x2) == len(x1):
+            sub = np.sort(np.random.default_rng(k).choice(len(x1), opts.max_points,
+                                                           replace=False))
+            subsets[k] = sub
+            x1, x2 = x1[sub], x2[sub]
         n = len(x1)
         infos[k].inlier_mask = np.ones(n, bool)
         ok = (
@@ -643,6 +656,20 @@ def efns_fundamental_batch(
             if not retry:
                 break
         logger.debug("EFNS: %d pairs still not converged after the retries", len(retry))
+    for k, sub in subsets.items():   # masks over all correspondences of subsampled pairs
+        info = infos[k]
+        if info.inlier_mask is None or info.inlier_mask.shape[0] != len(sub):
+            continue   # already over all (a retry) or degenerate
+        n_all = len(x1s[k])
+        if info.threshold_px is None:
+            full = np.zeros(n_all, bool)
+            full[sub] = info.inlier_mask
+        else:
+            d = sampson_distance(Fs[k], np.asarray(x1s[k], float).reshape(-1, 2),
+                                 np.asarray(x2s[k], float).reshape(-1, 2))
+            full = d <= info.threshold_px
+        info.inlier_mask = full
+        info.n_dropped = int(n_all - full.sum())
     return Fs, infos
 
 
@@ -721,8 +748,8 @@ def _solve_chunk(
         inner[rows] += sub["inner"]
 
     n_drop_rounds = 0
+    thr2 = None
     if dropping:
-        thr2 = None
         while n_drop_rounds < opts.max_drop_rounds:
             t1, t2 = _optimal_correction_n(res["u"], x1, x2, res["xt1"], res["xt2"])
             dist2 = np.sum(t1 * t1 + t2 * t2, axis=-1)
@@ -767,6 +794,8 @@ def _solve_chunk(
         F /= np.linalg.norm(F)
         n = len(norm[k][0])
         info.inlier_mask = w[j, :n] > 0
+        if thr2 is not None:
+            info.threshold_px = float(np.sqrt(thr2[j, 0]) * opts.f0)
         info.n_used = int(info.inlier_mask.sum())
         info.n_dropped = n - info.n_used
         info.outer_rounds = int(outer[j])

@@ -77,6 +77,10 @@ class MetricBAOptions:
     extra_params_from_round: int = 1
     #: Rounds of (BA, filter[, triangulate]); the last round ends with a BA and a filter.
     num_rounds: int = 2
+    #: Triangulate / complete / merge *before* each round's BA instead of after it (every round
+    #: then ends with a BA and a filter): for cameras that are already refined (e.g. on a subset
+    #: of the points), one round does what two do otherwise, with one BA fewer.
+    triangulate_first: bool = False
     #: Deregister images whose camera became bogus (focal ratio outside [0.1, 10], |k| > 1)
     #: or that keep fewer than this many observations (pycolmap.ObservationManager.filter_frames).
     min_num_observations_per_image: int = 10
@@ -202,30 +206,30 @@ def build_reconstruction(
     keep = np.zeros(len(ot), dtype=bool)
     keep[order[keep_idx]] = True
     n_conflicts = int(np.sum(~keep))
-    oi, op, ot = oi[keep], op[keep], ot[keep]
+    oi, op, ot, err = oi[keep], op[keep], ot[keep], err[keep]
     # group by track
     order = np.argsort(ot, kind="stable")
-    oi, op, ot = oi[order], op[order], ot[order]
-    tracks, starts = np.unique(ot, return_index=True)
-    ends = np.append(starts[1:], len(ot))
-    n_points = 0
-    for j, s, e in zip(tracks, starts, ends):
-        if e - s < min_track_length:
-            continue
+    oi, op, ot, err = oi[order], op[order], ot[order], err[order]
+    tracks, starts, counts = np.unique(ot, return_index=True, return_counts=True)
+    long_enough = counts >= min_track_length
+    # The one Python loop left (pycolmap adds points one by one); plain ints and
+    # Track.add_element(image_id, point2D_idx) are ~2.5x faster than TrackElement lists.
+    oil, opl = oi.tolist(), op.tolist()
+    for j, s, e in zip(tracks[long_enough].tolist(), starts[long_enough].tolist(),
+                       (starts + counts)[long_enough].tolist()):
         track = pycolmap.Track()
-        track.add_elements([pycolmap.TrackElement(int(i), int(p))
-                            for i, p in zip(oi[s:e], op[s:e])])
+        for i, p in zip(oil[s:e], opl[s:e]):
+            track.add_element(i, p)
         pt = pycolmap.Point3D()
         pt.xyz = X[j]
         pt.track = track
-        rec.add_point3D_with_id(int(j) + 1, pt)
-        n_points += 1
+        rec.add_point3D_with_id(j + 1, pt)
     rec.update_point_3d_errors()
-    errors = np.array([p.error for p in rec.points3D.values()])
+    used = np.repeat(long_enough, counts)
     logger.info("reconstruction built: %d cameras, %d images, %d points (%d conflicting "
-                "observations dropped), median point reprojection error %.3f px",
-                rec.num_cameras(), rec.num_reg_images(), n_points, n_conflicts,
-                float(np.median(errors)) if errors.size else float("nan"))
+                "observations dropped), median observation reprojection error %.3f px",
+                rec.num_cameras(), rec.num_reg_images(), int(long_enough.sum()), n_conflicts,
+                float(np.median(err[used])) if used.any() else float("nan"))
     return rec
 
 
@@ -369,9 +373,23 @@ def metric_refinement(rec: pycolmap.Reconstruction, options: MetricBAOptions | N
     # points behind a camera (from the projective stage's outliers) cannot be fixed by BA
     info["prefiltered_negative_depth"] = int(obs_manager.filter_observations_with_negative_depth())
 
+    def triangulate(rinfo: dict) -> None:
+        t0 = time.perf_counter()
+        tr, topt = tri["triangulator"], tri["options"]
+        if o.triangulate_new_points:
+            rinfo["triangulated"] = int(sum(tr.complete_image(topt, i)
+                                            for i in rec.reg_image_ids()))
+        if o.complete_tracks:
+            rinfo["completed"] = int(tr.complete_all_tracks(topt))
+        if o.merge_tracks:
+            rinfo["merged"] = int(tr.merge_all_tracks(topt))
+        rinfo["triangulation_seconds"] = time.perf_counter() - t0
+
     for r in range(max(1, o.num_rounds)):
         last = r == max(1, o.num_rounds) - 1
         rinfo: dict = {}
+        if tri is not None and o.triangulate_first:
+            triangulate(rinfo)
         # distortion starts at 0: free it once focal and poses have settled
         extra = o.refine_extra_params and (r >= o.extra_params_from_round or o.num_rounds <= 1)
         rinfo["ba"] = bundle_adjust(rec, o, refine_extra_params=extra)
@@ -386,17 +404,8 @@ def metric_refinement(rec: pycolmap.Reconstruction, options: MetricBAOptions | N
                            "few observations)", ids)
             obs_manager.deregister_frame(frame_id)
             info["deregistered_image_ids"] += ids
-        if tri is not None and not last:
-            t0 = time.perf_counter()
-            tr, topt = tri["triangulator"], tri["options"]
-            if o.triangulate_new_points:
-                rinfo["triangulated"] = int(sum(tr.complete_image(topt, i)
-                                                for i in rec.reg_image_ids()))
-            if o.complete_tracks:
-                rinfo["completed"] = int(tr.complete_all_tracks(topt))
-            if o.merge_tracks:
-                rinfo["merged"] = int(tr.merge_all_tracks(topt))
-            rinfo["triangulation_seconds"] = time.perf_counter() - t0
+        if tri is not None and not last and not o.triangulate_first:
+            triangulate(rinfo)
         rinfo.update(_stats(rec))
         info["rounds"].append(rinfo)
         logger.info("metric BA round %d: cost %.4g → %.4g (%d it, %.2f s), %d observations "
