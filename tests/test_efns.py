@@ -276,3 +276,54 @@ def test_bad_given_init_and_planar_scene():
     F_t, info_t = efns_fundamental(y1, y2)
     assert info.converged and info.rms_px < 1.0 < info.rms_px_init
     assert info.cost_px2 <= info_t.cost_px2 * (1 + 1e-9)
+
+
+def _band_outliers(rng, x1, x2, F, frac=0.1, lo=2.0, hi=4.0):
+    """Move ``frac`` of the second-image points 2-4 px off their epipolar line: wrong matches
+    that a matcher's 4 px epipolar band lets through (repeated structure)."""
+    x2 = x2.copy()
+    bad = rng.random(len(x1)) < frac
+    line = np.c_[x1, np.ones(len(x1))] @ F.T          # epipolar lines in image 2
+    normal = line[:, :2] / np.linalg.norm(line[:, :2], axis=1, keepdims=True)
+    step = rng.uniform(lo, hi, bad.sum()) * rng.choice([-1, 1], bad.sum())
+    x2[bad] += normal[bad] * step[:, None]
+    return x2, bad
+
+
+def test_adaptive_outlier_dropping_removes_band_outliers():
+    """3 sigma-hat (robust, per pair) drops wrong matches inside a 4 px band, keeps inliers, and
+    brings F closer to the truth than the fit on everything."""
+    rng = np.random.default_rng(7)
+    err_all, err_drop = [], []
+    for _ in range(6):
+        x1, x2, Ft = two_view_scene(rng, n=400)
+        x1n = x1 + rng.normal(scale=0.3, size=x1.shape)
+        x2n, bad = _band_outliers(rng, x1, x2 + rng.normal(scale=0.3, size=x2.shape), Ft)
+        F0, _ = efns_fundamental(x1n, x2n, options=EFNSOptions())
+        F1, info = efns_fundamental(x1n, x2n, options=EFNSOptions(outlier_sigmas=3.0,
+                                                                  max_drop_rounds=1))
+        assert info.converged
+        assert info.threshold_px is not None and 0.5 <= info.threshold_px < 2.0
+        dropped = ~info.inlier_mask
+        assert dropped[bad].mean() >= 0.85         # the wrong matches go
+        assert dropped[~bad].mean() <= 0.02        # the right ones stay
+        err_all.append(sign_dist(F0, Ft))
+        err_drop.append(sign_dist(F1, Ft))
+    assert np.mean(err_drop) < 0.5 * np.mean(err_all)
+
+
+def test_max_points_fits_a_subset_and_tests_all():
+    rng = np.random.default_rng(8)
+    x1, x2, Ft = two_view_scene(rng, n=3000)
+    x1n = x1 + rng.normal(scale=0.3, size=x1.shape)
+    x2n, bad = _band_outliers(rng, x1, x2 + rng.normal(scale=0.3, size=x2.shape), Ft)
+    opts = EFNSOptions(outlier_sigmas=3.0, max_drop_rounds=1)
+    F_full, info_full = efns_fundamental_batch([x1n], [x2n], options=opts)
+    F_sub, info_sub = efns_fundamental_batch(
+        [x1n], [x2n], options=EFNSOptions(**{**opts.__dict__, "max_points": 500}))
+    mask = info_sub[0].inlier_mask
+    assert mask.shape == (3000,)                   # over every correspondence
+    assert (~mask)[bad].mean() >= 0.85 and (~mask)[~bad].mean() <= 0.02
+    assert info_sub[0].n_used <= 500 < info_full[0].n_used   # the fit used the subset
+    # a 500-point ML fit is close to the 3000-point one (both far closer than the noise level)
+    assert sign_dist(F_sub[0], F_full[0]) < 5 * sign_dist(F_full[0], Ft) + 1e-6

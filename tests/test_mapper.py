@@ -107,3 +107,41 @@ def test_cli_mapper_and_colmap_reads_model(demo_scene, tmp_path):
                        env={"QT_QPA_PLATFORM": "offscreen", "PATH": "/usr/bin:/bin"})
     assert r.returncode == 0, r.stderr
     assert "Registered images: 12" in (r.stdout + r.stderr)
+
+
+def _copy_db(src, dst_dir):
+    dst = dst_dir / "database.db"
+    shutil.copyfile(src, dst)
+    wal = src.with_name(src.name + "-wal")
+    if wal.exists():
+        shutil.copyfile(wal, dst.with_name(dst.name + "-wal"))
+    return dst
+
+
+def test_image_in_no_triplet_is_placed_by_absolute_pose(tmp_path):
+    """Herz-Jesus-P8 with the last image matched to its neighbour only: no triplet reaches it,
+    so the projective core cannot place it; the mapper places it afterwards by absolute pose
+    on the model's points (as an incremental mapper registers its next image)."""
+    import sqlite3
+
+    from gpsfm_colmap.io.database import pair_id_from_image_ids
+
+    src = shared_path("strecha", "Herz-Jesus-P8", "database.db")
+    gt = pycolmap.Reconstruction(str(shared_path("strecha", "Herz-Jesus-P8", "gt")))
+    db = _copy_db(src, tmp_path)
+    con = sqlite3.connect(db)
+    last = max(r[0] for r in con.execute("SELECT image_id FROM images"))
+    keep = pair_id_from_image_ids(last - 1, last)
+    others = [pair_id_from_image_ids(i, last) for i in range(1, last - 1)]
+    con.executemany("DELETE FROM two_view_geometries WHERE pair_id = ?", [(p,) for p in others])
+    con.commit()
+    assert con.execute("SELECT COUNT(*) FROM two_view_geometries WHERE pair_id = ?",
+                       (keep,)).fetchone()[0] == 1
+    con.close()
+    models = reconstruct(db, output_path=tmp_path / "sparse")
+    rec = models[0]
+    assert rec.exists_image(last) and rec.image(last).has_pose
+    assert rec.image(last).num_points3D >= 100
+    acc = compare_to_ground_truth(rec, gt)
+    assert acc["registered"] == gt.num_reg_images()
+    assert acc["rot_max_deg"] < 1.0

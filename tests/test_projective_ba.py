@@ -108,7 +108,7 @@ def test_gradient_and_step_match_dense_normal_equations(dense_camera_limit):
     np.testing.assert_allclose(pred, -(g @ d + 0.5 * d @ H @ d), rtol=1e-6)
 
 
-@pytest.mark.parametrize("loss", ["trivial", "huber"])
+@pytest.mark.parametrize("loss", ["trivial", "huber", "cauchy"])
 def test_reaches_ground_truth_cost_level(loss):
     P, X, view, track, xy, _, _ = _scene(n=12, m=400, sigma=2e-3, seed=1)
     P0, X0 = _perturb(P, X, 0.02)
@@ -146,6 +146,26 @@ def test_huber_is_robust_to_gross_outliers():
     # Huber: the model reprojects near the clean points; plain least squares is dragged away.
     assert errs["huber"] < 1.5 * sigma
     assert errs["trivial"] > 3 * errs["huber"]
+
+
+def test_cauchy_ignores_gross_outliers_better_than_huber():
+    """A redescending loss (the mapper's default): an outlier's weight falls as δ²/r², so the
+    fit on the inliers is at least as good as Huber's, which still gives outliers a constant pull."""
+    sigma = 1e-3
+    P, X, view, track, xy, xy_clean, out = _scene(n=10, m=400, sigma=sigma, seed=5, outliers=0.08)
+    P0, X0 = _perturb(P, X, 0.01)
+    errs = {}
+    for loss in ["huber", "cauchy"]:
+        P1, X1, info = projective_bundle_adjustment(
+            P0, X0, view, track, xy, ProjectiveBAOptions(loss=loss, huber_delta=3 * sigma))
+        assert info.converged
+        err = np.linalg.norm(_resid(P1, X1, view, track, xy_clean), axis=1)
+        errs[loss] = np.sqrt(np.mean(err[~out] ** 2))
+    assert errs["cauchy"] < 1.3 * sigma
+    assert errs["cauchy"] <= errs["huber"]
+    rho, drho = pba._huber(np.array([0.0, 1.0, 100.0]), 1.0, "cauchy")
+    np.testing.assert_allclose(rho, np.log1p([0.0, 1.0, 100.0]))
+    np.testing.assert_allclose(drho, 1 / (1 + np.array([0.0, 1.0, 100.0])))
 
 
 def test_per_image_huber_delta():

@@ -210,6 +210,16 @@ def test_inconsistent_projective_input_is_flagged():
     res = self_calibrate(P, homogeneous(Xw), None, sizes, cam)
     assert not res.info["ok"]
     assert res.info["residual_rms"] > 0.05 or res.info["cheirality_fraction"] < 0.9
+    # the caller gets other upgrades to test on the images: distinct refinements, then one
+    # unrefined upgrade per fallback focal length, most plausible first
+    alt = res.info["alternatives"]
+    fixed = [a for a in alt if a.info["method"].startswith("fixed_focal")]
+    assert len(fixed) == len(SelfCalibrationOptions().fallback_focals)
+    f0 = sizes[0].max()
+    np.testing.assert_allclose([a.focal[0] / f0 for a in fixed],
+                               SelfCalibrationOptions().fallback_focals, rtol=1e-6)
+    for a in alt:
+        assert a.K.shape == (10, 3, 3) and np.isfinite(a.R).all()
 
 
 def test_invalid_input():
