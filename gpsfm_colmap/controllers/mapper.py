@@ -202,6 +202,10 @@ _CLI_OPTIONS: list[tuple[str, str, str]] = [
      "observations with a larger reprojection error (px) are removed"),
     ("filter_min_tri_angle", "metric_ba.filter_min_tri_angle",
      "points with a smaller triangulation angle (degrees) are removed"),
+    ("register_images", "register_images",
+     "place images no triplet reached (or the metric BA removed) by absolute pose"),
+    ("register_min_inliers", "register_min_inliers",
+     "inliers an absolute pose needs to place an image"),
     ("overwrite", "overwrite", "replace models already in the output folder"),
     ("write_projective", "write_projective", "also write projective_cameras.txt per model"),
     ("binary", "binary", "write binary (1) or text (0) models"),
@@ -839,11 +843,7 @@ def reconstruct(
     result = run_mapper(database_path, options)
     recs = [m.reconstruction for m in result.models]
     if image_path is not None and Path(image_path).is_dir():
-        for rec in recs:
-            try:
-                rec.extract_colors_for_all_images(str(image_path))
-            except Exception as e:  # colours are cosmetic; never lose a model for them
-                logger.warning("could not colour the points from %s: %s", image_path, e)
+        colour_points(recs, Path(image_path))
     log_summary(result)
     if out is not None:
         if not recs:
@@ -864,6 +864,26 @@ def reconstruct(
 
         write_report(result, Path(report_path))
     return dict(enumerate(recs))
+
+
+def colour_points(recs: list, image_path: Path) -> None:
+    """Colour the points from the images found under ``image_path`` (cosmetic: a missing
+    image, or a folder without the images, gives one warning, never a lost model)."""
+    names = {rec.image(i).name for rec in recs for i in rec.reg_image_ids()}
+    found = {n for n in names if (image_path / n).is_file()}
+    if len(found) < len(names):
+        logger.warning("%d of %d images not found under %s%s", len(names) - len(found),
+                       len(names), image_path,
+                       "; the points are not coloured" if not found else
+                       "; their points keep the default colour")
+    if not found:
+        return
+    with quiet_pycolmap():   # COLMAP logs one line per unreadable image itself
+        for rec in recs:
+            try:
+                rec.extract_colors_for_all_images(str(image_path))
+            except Exception as e:  # colours are cosmetic; never lose a model for them
+                logger.warning("could not colour the points from %s: %s", image_path, e)
 
 
 def log_summary(result: MapperResult) -> None:

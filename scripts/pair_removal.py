@@ -1,0 +1,123 @@
+#!/usr/bin/env python
+"""Robustness to a sparser view graph: the mapper on copies of a database with a random
+fraction of its verified pairs removed.
+
+    python scripts/pair_removal.py                          # the three Strecha scenes
+    python scripts/pair_removal.py --fractions 0.3 0.5 --seeds 24 --csv out.csv
+    python scripts/pair_removal.py --scenes entry-P10 --fractions 0.3 --seeds 12
+
+For every scene, fraction and seed a COPY of ``../shared/data/strecha/<scene>/database.db`` loses
+that fraction of its ``two_view_geometries`` rows (seeded), the mapper runs on it, and the model
+is compared with the ground truth.  A run succeeds when every image is registered, the median
+relative rotation error is below 1 degree and the largest below 5 degrees (no misplaced camera).
+The input database is never modified.  Prints one line per failure and one summary per scene and
+fraction (successes, median and largest time, median rotation error).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import logging
+import shutil
+import sqlite3
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+import pycolmap  # noqa: E402
+
+from gpsfm_colmap.controllers.mapper import reconstruct  # noqa: E402
+from gpsfm_colmap.errors import UserError  # noqa: E402
+from gpsfm_colmap.evaluation import compare_to_ground_truth  # noqa: E402
+from gpsfm_colmap.log import logger  # noqa: E402
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "strecha"
+SCENES = ["fountain-P11", "Herz-Jesus-P8", "entry-P10"]
+
+
+def thinned_copy(src: Path, dst_dir: Path, fraction: float, seed: int) -> tuple[Path, int]:
+    """A copy of ``src`` without ``fraction`` of its verified pairs; (path, pairs kept)."""
+    dst = dst_dir / "database.db"
+    shutil.copyfile(src, dst)
+    wal = src.with_name(src.name + "-wal")
+    if wal.exists():
+        shutil.copyfile(wal, dst.with_name(dst.name + "-wal"))
+    con = sqlite3.connect(dst)
+    try:
+        ids = [r[0] for r in con.execute("SELECT pair_id FROM two_view_geometries "
+                                         "WHERE rows > 0 ORDER BY pair_id")]
+        drop = np.random.default_rng(seed).random(len(ids)) < fraction
+        con.executemany("DELETE FROM two_view_geometries WHERE pair_id = ?",
+                        [(p,) for p, d in zip(ids, drop) if d])
+        con.commit()
+    finally:
+        con.close()
+    return dst, int((~drop).sum())
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenes", nargs="+", default=SCENES)
+    ap.add_argument("--fractions", nargs="+", type=float, default=[0.3])
+    ap.add_argument("--seeds", type=int, default=12)
+    ap.add_argument("--first_seed", type=int, default=0)
+    ap.add_argument("--csv", type=Path, default=None)
+    args = ap.parse_args(argv)
+    logger.setLevel(logging.ERROR)
+    pycolmap.logging.minloglevel = 2
+    rows = []
+    for scene in args.scenes:
+        src = DATA / scene / "database.db"
+        if not src.exists():
+            print(f"{scene}: {src} not found (../shared beside the clone)", file=sys.stderr)
+            return 2
+        gt = pycolmap.Reconstruction(str(DATA / scene / "gt"))
+        for fraction in args.fractions:
+            ok, times, rot = 0, [], []
+            for seed in range(args.first_seed, args.first_seed + args.seeds):
+                with tempfile.TemporaryDirectory() as tmp:
+                    db, kept = thinned_copy(src, Path(tmp), fraction, seed)
+                    t0 = time.perf_counter()
+                    try:
+                        models = reconstruct(db)
+                        why = ""
+                    except UserError as e:
+                        models, why = {}, str(e)
+                    dt = time.perf_counter() - t0
+                acc = compare_to_ground_truth(models[0], gt) if models else {}
+                good = bool(models) and acc["registered"] == gt.num_reg_images() and \
+                    acc["rot_median_deg"] < 1.0 and acc["rot_max_deg"] < 5.0
+                ok += good
+                times.append(dt)
+                rot.append(acc.get("rot_median_deg", np.nan))
+                row = dict(scene=scene, fraction=fraction, seed=seed, pairs=kept,
+                           success=int(good), seconds=round(dt, 3),
+                           registered=acc.get("registered", 0),
+                           rot_median_deg=acc.get("rot_median_deg", np.nan),
+                           rot_max_deg=acc.get("rot_max_deg", np.nan))
+                rows.append(row)
+                if not good:
+                    print(f"  fail: {scene} fraction {fraction} seed {seed}: {kept} pairs, "
+                          f"{row['registered']:.0f}/{gt.num_reg_images()} registered, rotation "
+                          f"median {row['rot_median_deg']:.3g} max {row['rot_max_deg']:.3g} deg"
+                          f"{' (' + why + ')' if why else ''}")
+            print(f"{scene:14s} fraction {fraction:.2f}: {ok}/{args.seeds} succeed, time median "
+                  f"{np.median(times):.2f} s (max {np.max(times):.2f}), rotation median "
+                  f"{np.nanmedian(rot):.4f} deg")
+    if args.csv:
+        with open(args.csv, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(rows[0]))
+            w.writeheader()
+            w.writerows(rows)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
