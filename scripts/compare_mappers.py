@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import csv
-import shutil
 import sys
 import tempfile
 import time
@@ -28,26 +27,17 @@ import pycolmap  # noqa: E402
 
 from gpsfm_colmap.controllers.mapper import reconstruct  # noqa: E402
 from gpsfm_colmap.evaluation import compare_to_ground_truth  # noqa: E402
-from gpsfm_colmap.io.database import read_database  # noqa: E402
+from gpsfm_colmap.io.database import copy_database, read_database  # noqa: E402
 
 COLUMNS = ["mapper", "seconds", "ratio", "models", "registered", "images", "points",
            "reproj_px", "focal_px", "rot_median_deg", "rot_max_deg", "pos_median", "pos_max",
            "focal_median_rel"]
 
 
-def _copy_db(src: Path, dst_dir: Path) -> Path:
-    dst = dst_dir / "database.db"
-    shutil.copyfile(src, dst)
-    wal = src.with_name(src.name + "-wal")
-    if wal.exists():
-        shutil.copyfile(wal, dst.with_name(dst.name + "-wal"))
-    return dst
-
-
 def run_one(name: str, db: Path, image_path: str, work: Path) -> tuple[float, dict]:
     d = work / name
     d.mkdir()
-    db_copy = _copy_db(db, d)
+    db_copy = copy_database(db, d / "database.db")
     out = d / "sparse"
     out.mkdir()
     if not image_path:  # pycolmap's mappers want an existing folder; the images are optional

@@ -47,10 +47,9 @@ FRACTIONS = [0.0, 0.05, 0.1, 0.2, 0.3, 0.5]
 
 
 def _single_file_copy(src: Path, dst: Path) -> Path:
-    shutil.copyfile(src, dst)
-    wal = src.with_name(src.name + "-wal")
-    if wal.exists():
-        shutil.copyfile(wal, dst.with_name(dst.name + "-wal"))
+    from gpsfm_colmap.io.database import copy_database
+
+    copy_database(src, dst)
     con = sqlite3.connect(dst)
     con.execute("PRAGMA wal_checkpoint(TRUNCATE)")
     con.execute("PRAGMA journal_mode=DELETE")

@@ -19,7 +19,6 @@ from __future__ import annotations
 import argparse
 import csv
 import logging
-import shutil
 import sqlite3
 import sys
 import tempfile
@@ -35,6 +34,7 @@ import pycolmap  # noqa: E402
 from gpsfm_colmap.controllers.mapper import reconstruct  # noqa: E402
 from gpsfm_colmap.errors import UserError  # noqa: E402
 from gpsfm_colmap.evaluation import compare_to_ground_truth  # noqa: E402
+from gpsfm_colmap.io.database import copy_database  # noqa: E402
 from gpsfm_colmap.log import logger  # noqa: E402
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "strecha"
@@ -43,11 +43,7 @@ SCENES = ["fountain-P11", "Herz-Jesus-P8", "entry-P10"]
 
 def thinned_copy(src: Path, dst_dir: Path, fraction: float, seed: int) -> tuple[Path, int]:
     """A copy of ``src`` without ``fraction`` of its verified pairs; (path, pairs kept)."""
-    dst = dst_dir / "database.db"
-    shutil.copyfile(src, dst)
-    wal = src.with_name(src.name + "-wal")
-    if wal.exists():
-        shutil.copyfile(wal, dst.with_name(dst.name + "-wal"))
+    dst = copy_database(src, dst_dir / "database.db")
     con = sqlite3.connect(dst)
     try:
         ids = [r[0] for r in con.execute("SELECT pair_id FROM two_view_geometries "

@@ -109,26 +109,17 @@ def test_cli_mapper_and_colmap_reads_model(demo_scene, tmp_path):
     assert "Registered images: 12" in (r.stdout + r.stderr)
 
 
-def _copy_db(src, dst_dir):
-    dst = dst_dir / "database.db"
-    shutil.copyfile(src, dst)
-    wal = src.with_name(src.name + "-wal")
-    if wal.exists():
-        shutil.copyfile(wal, dst.with_name(dst.name + "-wal"))
-    return dst
-
-
 def test_image_in_no_triplet_is_placed_by_absolute_pose(tmp_path):
     """Herz-Jesus-P8 with the last image matched to its neighbour only: no triplet reaches it,
     so the projective core cannot place it; the mapper places it afterwards by absolute pose
     on the model's points (as an incremental mapper registers its next image)."""
     import sqlite3
 
-    from gpsfm_colmap.io.database import pair_id_from_image_ids
+    from gpsfm_colmap.io.database import copy_database, pair_id_from_image_ids
 
     src = shared_path("strecha", "Herz-Jesus-P8", "database.db")
     gt = pycolmap.Reconstruction(str(shared_path("strecha", "Herz-Jesus-P8", "gt")))
-    db = _copy_db(src, tmp_path)
+    db = copy_database(src, tmp_path / "database.db")
     con = sqlite3.connect(db)
     last = max(r[0] for r in con.execute("SELECT image_id FROM images"))
     keep = pair_id_from_image_ids(last - 1, last)

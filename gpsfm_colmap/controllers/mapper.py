@@ -31,7 +31,7 @@ import numpy as np
 from ..errors import UserError
 from ..estimators.efns import EFNSOptions, efns_fundamental_batch
 from ..estimators.metric_ba import (MetricBAOptions, build_reconstruction, bundle_adjust,
-                                   metric_refinement)
+                                   database_cache, metric_refinement, triangulator_options)
 from ..estimators.self_calibration import SelfCalibrationOptions, self_calibrate
 from ..estimators.triangulation import triangulate_tracks
 from ..io.database import (DatabaseData, ReadOptions, check_database_path, read_database,
@@ -259,12 +259,12 @@ def refine_fundamental_matrices(
     """EFNS for every usable pair: pair_id -> F (x2ᵀ F x1 = 0), and a summary.
 
     The summary's ``inlier_masks`` maps pair_id -> (n_matches,) bool, the matches the
-    estimate kept (all True where EFNS was not used or fell back to COLMAP's F).
+    estimate kept, for the pairs where EFNS dropped some (the others keep all).
     """
     F = {p.pair_id: p.F for p in data.pairs}
     summary = {"pairs": len(data.pairs), "refined": 0, "fallback": 0, "rms_before": [],
                "rms_after": [], "dropped_matches": 0,
-               "inlier_masks": {p.pair_id: np.ones(p.num_inliers, bool) for p in data.pairs}}
+               "inlier_masks": {}}
     if not options.use_efns or not data.pairs:
         return F, summary
     x1s = [data.keypoints[p.image_id1][p.matches[:, 0]] for p in data.pairs]
@@ -280,7 +280,8 @@ def refine_fundamental_matrices(
         if info.converged and np.all(np.isfinite(Fk)):
             F[p.pair_id] = Fk
             summary["refined"] += 1
-            if info.inlier_mask is not None and info.inlier_mask.shape == (p.num_inliers,):
+            if info.inlier_mask is not None and info.inlier_mask.shape == (p.num_inliers,) \
+                    and not info.inlier_mask.all():
                 summary["inlier_masks"][p.pair_id] = info.inlier_mask
                 summary["dropped_matches"] += int((~info.inlier_mask).sum())
         else:
@@ -307,7 +308,7 @@ def pairs_for_tracks(data: DatabaseData, summary: dict, options: MapperOptions) 
     out, lost = [], 0
     for p in data.pairs:
         mask = summary["inlier_masks"].get(p.pair_id)
-        q = p if mask is None or mask.all() else dataclasses.replace(p, matches=p.matches[mask])
+        q = p if mask is None else dataclasses.replace(p, matches=p.matches[mask])
         if q.num_inliers >= options.read.min_num_inliers:
             out.append(q)
         else:
@@ -411,16 +412,8 @@ def register_missing_images(rec, image_ids: np.ndarray, database_path: str | Non
         return []
     db = pycolmap.Database.open(str(database_path))
     try:
-        copts = pycolmap.DatabaseCacheOptions()
-        names = {db.read_image(int(i)).name for i in image_ids if db.exists_image(int(i))}
-        copts.image_names = names
-        old_level = pycolmap.logging.minloglevel
-        if not logger.isEnabledFor(logging.DEBUG):
-            pycolmap.logging.minloglevel = max(old_level, 1)
-        try:
-            cache = pycolmap.DatabaseCache.create(db, copts)
-        finally:
-            pycolmap.logging.minloglevel = old_level
+        cache = database_cache(db, {db.read_image(int(i)).name for i in image_ids
+                                    if db.exists_image(int(i))})
     finally:
         db.close()
     mapper = pycolmap.IncrementalMapper(cache)
@@ -431,10 +424,7 @@ def register_missing_images(rec, image_ids: np.ndarray, database_path: str | Non
     mopts.filter_max_reproj_error = options.filter_max_reproj_error
     mopts.filter_min_tri_angle = options.filter_min_tri_angle
     mopts.random_seed = options.random_seed
-    topt = pycolmap.IncrementalTriangulatorOptions()
-    topt.complete_max_reproj_error = topt.merge_max_reproj_error = options.filter_max_reproj_error
-    topt.min_angle = options.filter_min_tri_angle
-    topt.random_seed = options.random_seed
+    topt = triangulator_options(options)
     placed = []
     # several passes: an image placed now may carry the points the next one needs
     for _ in range(3):

@@ -681,13 +681,8 @@ def _drop_thresholds(dist2: np.ndarray, w: np.ndarray, opts: EFNSOptions) -> np.
     hi = np.inf if opts.outlier_threshold_px is None else opts.outlier_threshold_px / opts.f0
     if not opts.outlier_sigmas:
         return np.full((len(dist2), 1), hi**2)
-    d = np.where(w > 0, np.sqrt(dist2), np.inf)
-    n = (w > 0).sum(axis=1)
-    # median over each pair's real points (the padding sorts to the end as +inf)
-    d.sort(axis=1)
-    rows = np.arange(len(d))
-    lo_i, hi_i = np.maximum(n - 1, 0) // 2, np.maximum(n, 1) // 2
-    sigma = 1.4826 * 0.5 * (d[rows, lo_i] + d[rows, hi_i])
+    # every pair of a chunk has >= _MIN_POINTS real points, so no row is all NaN
+    sigma = 1.4826 * np.nanmedian(np.where(w > 0, np.sqrt(dist2), np.nan), axis=1)
     thr = np.clip(opts.outlier_sigmas * np.where(np.isfinite(sigma), sigma, np.inf),
                   opts.outlier_min_px / opts.f0, hi)
     return (thr**2)[:, None]

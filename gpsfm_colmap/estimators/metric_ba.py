@@ -32,6 +32,8 @@ __all__ = [
     "metric_refinement",
     "bundle_adjust",
     "triangulate_from_database",
+    "database_cache",
+    "triangulator_options",
 ]
 
 _LOSSES = {
@@ -295,6 +297,30 @@ def _stats(rec: pycolmap.Reconstruction) -> dict:
     )
 
 
+def database_cache(db: pycolmap.Database, image_names: set[str]) -> pycolmap.DatabaseCache:
+    """pycolmap's in-memory correspondence graph of ``image_names`` (glog quiet unless DEBUG)."""
+    copts = pycolmap.DatabaseCacheOptions()
+    copts.image_names = image_names
+    # DatabaseCache logs a dozen INFO lines through glog; keep them for --verbose only
+    old_level = pycolmap.logging.minloglevel
+    if not logger.isEnabledFor(logging.DEBUG):
+        pycolmap.logging.minloglevel = max(old_level, 1)
+    try:
+        return pycolmap.DatabaseCache.create(db, copts)
+    finally:
+        pycolmap.logging.minloglevel = old_level
+
+
+def triangulator_options(o: MetricBAOptions) -> pycolmap.IncrementalTriangulatorOptions:
+    """Triangulation, completion and merging with the refinement's filter thresholds."""
+    topt = pycolmap.IncrementalTriangulatorOptions()
+    topt.complete_max_reproj_error = o.filter_max_reproj_error
+    topt.merge_max_reproj_error = o.filter_max_reproj_error
+    topt.min_angle = o.filter_min_tri_angle
+    topt.random_seed = o.random_seed
+    return topt
+
+
 def _open_triangulator(rec: pycolmap.Reconstruction, database_path: str, o: MetricBAOptions):
     """Correspondence graph (DatabaseCache), ObservationManager and IncrementalTriangulator over
     ``rec``, or ``None`` (with a logged reason) when the database does not fit ``rec``.
@@ -314,16 +340,7 @@ def _open_triangulator(rec: pycolmap.Reconstruction, database_path: str, o: Metr
                                "database but %d points2D", image_id,
                                db.num_keypoints_for_image(image_id), im.num_points2D())
                 return None
-        copts = pycolmap.DatabaseCacheOptions()
-        copts.image_names = {rec.image(i).name for i in rec.reg_image_ids()}
-        # DatabaseCache logs a dozen INFO lines through glog; keep them for --verbose only
-        old_level = pycolmap.logging.minloglevel
-        if not logger.isEnabledFor(logging.DEBUG):
-            pycolmap.logging.minloglevel = max(old_level, 1)
-        try:
-            cache = pycolmap.DatabaseCache.create(db, copts)
-        finally:
-            pycolmap.logging.minloglevel = old_level
+        cache = database_cache(db, {rec.image(i).name for i in rec.reg_image_ids()})
     finally:
         db.close()
     graph = cache.correspondence_graph
@@ -333,11 +350,7 @@ def _open_triangulator(rec: pycolmap.Reconstruction, database_path: str, o: Metr
             return None
     obs_manager = pycolmap.ObservationManager(rec, graph)
     triangulator = pycolmap.IncrementalTriangulator(graph, rec, obs_manager)
-    topt = pycolmap.IncrementalTriangulatorOptions()
-    topt.complete_max_reproj_error = o.filter_max_reproj_error
-    topt.merge_max_reproj_error = o.filter_max_reproj_error
-    topt.min_angle = o.filter_min_tri_angle
-    topt.random_seed = o.random_seed
+    topt = triangulator_options(o)
     # keep the objects that must outlive the triangulator together
     return dict(cache=cache, graph=graph, obs_manager=obs_manager, triangulator=triangulator,
                 options=topt)

@@ -254,10 +254,7 @@ class ReadOnlyDatabase:
         self._tmpdir = tempfile.mkdtemp(prefix="gpsfm_db_")
         copy = Path(self._tmpdir) / self.path.name
         try:
-            shutil.copyfile(self.path, copy)
-            wal = self.path.with_name(self.path.name + "-wal")
-            if wal.exists():
-                shutil.copyfile(wal, copy.with_name(copy.name + "-wal"))
+            copy_database(self.path, copy)
             return self._open_waiting(copy)
         except sqlite3.DatabaseError as e:
             self.close()
@@ -580,6 +577,20 @@ def _read_tables(
     )
 
 
+def copy_database(src: str | os.PathLike, dst: str | os.PathLike) -> Path:
+    """Copy a COLMAP database file and its ``-wal`` journal (when there is one) to ``dst``.
+
+    Only reads ``src``: the copy is what pycolmap (which opens databases read-write) or a
+    corrupting experiment may touch.  Returns ``dst`` as a Path.
+    """
+    src, dst = Path(src), Path(dst)
+    shutil.copyfile(src, dst)
+    wal = src.with_name(src.name + "-wal")
+    if wal.exists():
+        shutil.copyfile(wal, dst.with_name(dst.name + "-wal"))
+    return dst
+
+
 def write_sanitized_copy(data: DatabaseData, dst: str | os.PathLike) -> Path:
     """Copy ``data.path`` to ``dst`` (a TEMPORARY path) keeping only what the reader accepted.
 
@@ -593,12 +604,7 @@ def write_sanitized_copy(data: DatabaseData, dst: str | os.PathLike) -> Path:
     """
     import pycolmap
 
-    dst = Path(dst)
-    src = Path(data.path)
-    shutil.copyfile(src, dst)
-    wal = src.with_name(src.name + "-wal")
-    if wal.exists():
-        shutil.copyfile(wal, dst.with_name(dst.name + "-wal"))
+    dst = copy_database(data.path, dst)
     con = sqlite3.connect(dst, isolation_level=None)
     try:
         tables = {r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type='table'")}
