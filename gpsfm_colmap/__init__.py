@@ -38,3 +38,8 @@ def __getattr__(name: str):
     if name in _EXPORTS:
         return getattr(importlib.import_module(_EXPORTS[name], __name__), name)
     raise AttributeError(f"module 'gpsfm_colmap' has no attribute {name!r}")
+
+
+def __dir__() -> list[str]:
+    """The public API too (its names are imported lazily, on first use)."""
+    return sorted(set(globals()) | set(__all__))

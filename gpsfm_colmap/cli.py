@@ -1,38 +1,84 @@
 """Command line: ``gpsfm-colmap {inspect,mapper,demo}`` (``python -m gpsfm_colmap`` too).
 
 Exit codes: 0 done; 2 a user's mistake (a :class:`~gpsfm_colmap.errors.UserError`: one sentence
-on stderr naming the problem and the fix); 130 Ctrl-C (SIGINT), 143 SIGTERM, 129 SIGHUP — one
+on stderr naming the problem and the fix); 3 a model failed verification (it disagrees with
+the verified pairs it came from: the models that passed were written, it was not unless
+``--write_unverified 1``); 130 Ctrl-C (SIGINT), 143 SIGTERM, 129 SIGHUP — one
 line, the database untouched, no partial model and no temporary folder left; 1 an internal error
 (a bug): one line, and the traceback with ``--log_level debug``.  See docs/reliability.md.
 """
 
 from __future__ import annotations
 
+# Only the standard library and the package's light modules here: the console script imports this
+# module before main() can catch Ctrl-C, so numpy, scipy and pycolmap are imported inside main().
 import argparse
+import difflib
 import logging
 import os
-import signal
+import re
 import sys
-import threading
 import time
 import traceback
 import warnings
-from collections.abc import Iterator, Sequence
-from contextlib import contextmanager
+from collections.abc import Sequence
 from pathlib import Path
 
-import numpy as np
-
-from .errors import Interrupted, UserError
+from .errors import Interrupted, UnverifiedModelError, UserError
 from .log import logger
+from .signals import signals_deferred, termination_signals_raise
+
+PROG = "gpsfm-colmap"
+_NUMBER = re.compile(r"^-\.?\d")  # a negative number is a value, not a flag
 
 
 class _ArgumentParser(argparse.ArgumentParser):
-    """argparse that exits with code 2 and one line (its default prints usage too)."""
+    """argparse that exits with code 2 and one line ``gpsfm-colmap COMMAND: error: ...``.
+
+    No abbreviated flags (``--output`` is not ``--output_path``), and a flag it does not know is
+    named first, with the nearest known flag, before any complaint about a missing one.
+    """
+
+    def __init__(self, *args, **kwargs) -> None:
+        kwargs.setdefault("allow_abbrev", False)
+        super().__init__(*args, **kwargs)
+        self._error_prog = self.prog
 
     def error(self, message: str) -> None:  # type: ignore[override]
-        sys.stderr.write(f"{self.prog}: error: {message}\n")
+        sys.stderr.write(f"{self._error_prog}: error: {message}\n")
         raise SystemExit(2)
+
+    def parse_known_args(self, args=None, namespace=None):  # type: ignore[override]
+        args = list(sys.argv[1:] if args is None else args)
+        self._check_flags(args)
+        return super().parse_known_args(args, namespace)
+
+    def _check_flags(self, args: list[str]) -> None:
+        commands: dict[str, argparse.ArgumentParser] = {}
+        for a in self._actions:
+            if isinstance(a, argparse._SubParsersAction):
+                commands.update(a.choices)
+        self._error_prog = self.prog
+        known = set(self._option_string_actions)
+        unknown = []
+        for tok in args:
+            if tok == "--":
+                break
+            if tok in commands:  # the subcommand's parser checks the rest
+                self._error_prog = f"{self.prog} {tok}"
+                break
+            if tok.startswith("-") and not _NUMBER.match(tok):
+                name = tok.split("=", 1)[0]
+                if name not in known:
+                    unknown.append(name)
+        if unknown:
+            flags = sorted(f for f in known if f.startswith("--"))
+            parts = []
+            for name in unknown:
+                near = difflib.get_close_matches(name, flags, n=1, cutoff=0.6)
+                parts.append(name + (f" (did you mean {near[0]}?)" if near else ""))
+            self.error(f"unrecognized argument{'s' if len(parts) > 1 else ''} "
+                       f"{', '.join(parts)}")
 
 
 def _formatter(prog: str) -> argparse.HelpFormatter:
@@ -62,7 +108,10 @@ def _setup_logging(args: argparse.Namespace) -> None:
     logger.propagate = False
 
 
-def _histogram_line(lengths: np.ndarray) -> str:
+def _histogram_line(lengths) -> str:
+    """``2:n2 3:n3 ...`` of the track lengths (a numpy int array)."""
+    import numpy as np
+
     if lengths.size == 0:
         return "-"
     top = int(lengths.max())
@@ -74,15 +123,14 @@ def _histogram_line(lengths: np.ndarray) -> str:
 
 
 def cmd_inspect(args: argparse.Namespace) -> int:
-    from .io.database import read_database
+    from .io.database import check_lock_timeout, read_database
+    from .processors.pair_filter import filter_pairs
     from .scene.tracks import build_tracks
     from .scene.view_graph import ViewGraph
 
     t0 = time.perf_counter()
-    timeout = float(args.database_lock_timeout)
-    if not (0.0 <= timeout <= 86400.0):
-        raise UserError("Invalid option: database_lock_timeout must be between 0 and 86400 s.")
-    data = read_database(args.database_path, timeout_s=timeout)
+    timeout = check_lock_timeout(args.database_lock_timeout)
+    data = filter_pairs(read_database(args.database_path, timeout_s=timeout))
     t_read = time.perf_counter() - t0
     tracks = build_tracks(data.keypoints, data.pairs)
     graph = ViewGraph.from_pairs(data.pairs)
@@ -117,8 +165,8 @@ def cmd_inspect(args: argparse.Namespace) -> int:
     out.append(f"Tracks: {tracks.n_tracks}  (observations: {tracks.n_obs}, "
                f"mean length: {mean_len:.2f})")
     out.append(f"  length histogram: {_histogram_line(lengths)}")
-    out.append(f"  conflicting tracks (an image seen twice): {tracks.num_conflicting}, "
-               f"observations dropped: {tracks.num_dropped_observations}")
+    out.append(f"  matches not united (they would put a track twice in one image): "
+               f"{tracks.num_refused_unions}")
     out.append(f"View graph: {graph.n_images} images in {len(comps)} component(s); "
                f"sizes: {' '.join(str(c.size) for c in comps) or '-'}")
     unmatched = sorted(set(data.images) - set(graph.image_ids.tolist()))
@@ -127,6 +175,25 @@ def cmd_inspect(args: argparse.Namespace) -> int:
         more = f" (+{len(unmatched) - 10} more)" if len(unmatched) > 10 else ""
         out.append(f"Images in no usable pair: {len(unmatched)}: {names}{more}")
     out.append(f"Read in {t_read:.3f} s, tracks and view graph in {t_all - t_read:.3f} s")
+    print("\n".join(out))
+    return 0
+
+
+def cmd_view_graph_check(args: argparse.Namespace) -> int:
+    from .controllers.view_graph_check import run_view_graph_check
+
+    res = run_view_graph_check(args.database_path, args.output_database_path,
+                               lock_timeout_s=args.database_lock_timeout)
+    names = res.image_names
+    out = []
+    for s in res.suspects + res.kept_for_connectivity:
+        out.append(f"{names.get(s.image_id1, s.image_id1)} {names.get(s.image_id2, s.image_id2)}"
+                   f"  inliers {s.num_inliers}  score {s.score:.2f}  {s.reason}")
+    written = f"; wrote {args.output_database_path}" if args.output_database_path else ""
+    out.append(f"{res.num_suspects} suspect pair(s) of {res.num_pairs} "
+               f"({res.num_judged} judged in {res.num_triplets} triplets, "
+               f"{len(res.kept_for_connectivity)} more kept for connectivity) "
+               f"in {res.seconds:.1f} s{written}")
     print("\n".join(out))
     return 0
 
@@ -140,11 +207,10 @@ def _remove_if_empty(folder: Path) -> None:
 
 def cmd_mapper(args: argparse.Namespace) -> int:
     from .controllers.mapper import MapperOptions, reconstruct
+    from .io.database import check_lock_timeout
 
     options = MapperOptions.from_args(args)
-    timeout = float(args.database_lock_timeout)
-    if not (0.0 <= timeout <= 86400.0):
-        raise UserError("Invalid option: database_lock_timeout must be between 0 and 86400 s.")
+    timeout = check_lock_timeout(args.database_lock_timeout)
     options.read.lock_timeout_s = timeout
     out = Path(args.output_path)
     try:
@@ -175,7 +241,7 @@ def cmd_demo(args: argparse.Namespace) -> int:
 
 def build_parser() -> argparse.ArgumentParser:
     parser = _ArgumentParser(
-        prog="gpsfm-colmap",
+        prog=PROG,
         description="Global projective structure-from-motion for COLMAP databases.",
         formatter_class=_formatter,
     )
@@ -190,6 +256,19 @@ def build_parser() -> argparse.ArgumentParser:
     _add_lock_timeout(p)
     _add_common(p)
     p.set_defaults(func=cmd_inspect)
+
+    p = sub.add_parser("view_graph_check",
+                       help="find verified pairs that are wrong but self-consistent (repeated "
+                            "structure); optionally write a cleaned copy of the database",
+                       formatter_class=_formatter)
+    p.add_argument("--database_path", required=True, help="COLMAP database (read only)")
+    p.add_argument("--output_database_path", default=None,
+                   help="write a copy of the database without the suspect pairs' "
+                        "two_view_geometries rows (raw matches kept: COLMAP's mappers only use "
+                        "two_view_geometries); never the input")
+    _add_lock_timeout(p)
+    _add_common(p)
+    p.set_defaults(func=cmd_view_graph_check)
 
     p = sub.add_parser("mapper", help="reconstruct a COLMAP sparse model from a database",
                        formatter_class=_formatter)
@@ -219,46 +298,33 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-#: Signals that end a run like Ctrl-C does (exit code 128 + signal number).
-_TERMINATION_SIGNALS = tuple(
-    getattr(signal, name) for name in ("SIGTERM", "SIGHUP") if hasattr(signal, name)
-)
-
-
-def _raise_interrupted(signum: int, frame: object) -> None:
-    raise Interrupted(signum)
-
-
-@contextmanager
-def _termination_signals_raise() -> Iterator[None]:
-    """SIGTERM/SIGHUP raise :class:`Interrupted` (unwound like KeyboardInterrupt) meanwhile."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    old = {}
-    for s in _TERMINATION_SIGNALS:
-        if signal.getsignal(s) is signal.SIG_IGN:  # e.g. nohup: keep ignoring it
-            continue
-        old[s] = signal.signal(s, _raise_interrupted)
-    try:
-        yield
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-
-
 def main(argv: Sequence[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    """The console entry point: returns the exit code (see the module's docstring)."""
+    try:
+        # The first thing: Ctrl-C (or SIGTERM) while the heavy modules import is acted on once
+        # they have, as a clean exit 130 (143) instead of a traceback from inside an import.
+        with termination_signals_raise(), signals_deferred(None):
+            parser = build_parser()
+            args = parser.parse_args(argv)
+    except Interrupted as e:
+        print(f"{PROG}: terminated by {e.signame}; nothing was written.", file=sys.stderr)
+        return 128 + e.signum
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted; nothing was written.", file=sys.stderr)
+        return 130
+    return _run(parser, args)
+
+
+def _run(parser: argparse.ArgumentParser, args: argparse.Namespace) -> int:
     if not getattr(args, "command", None):
         parser.print_help()
         return 0
     _setup_logging(args)
-    prog = f"gpsfm-colmap {args.command}"
+    prog = f"{PROG} {args.command}"
     untouched = ("the database was not changed and no partial model was left"
                  if args.command == "mapper" else "nothing was written")
     try:
-        with _termination_signals_raise(), warnings.catch_warnings():
+        with termination_signals_raise(), warnings.catch_warnings():
             if not logger.isEnabledFor(logging.DEBUG):
                 # numpy's overflow/invalid-value notes on damaged data are not for the user
                 warnings.simplefilter("ignore", RuntimeWarning)
@@ -266,6 +332,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     except UserError as e:
         print(f"{prog}: error: {e}", file=sys.stderr)
         return 2
+    except UnverifiedModelError as e:  # the verified models were written; this one is wrong
+        print(f"{prog}: error: {e}", file=sys.stderr)
+        return 3
     except Interrupted as e:
         print(f"{prog}: terminated by {e.signame}; {untouched}.", file=sys.stderr)
         return 128 + e.signum

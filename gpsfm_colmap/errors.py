@@ -13,6 +13,14 @@ class DatabaseError(UserError):
     """The database file cannot be read as a COLMAP database."""
 
 
+class UnverifiedModelError(Exception):
+    """A reconstructed model disagrees with the verified pairs it came from.
+
+    Raised after the verified models were written (and, with ``write_unverified``, the failed
+    ones too); the CLI reports it in one sentence with exit code 3.
+    """
+
+
 class Interrupted(KeyboardInterrupt):
     """A termination signal (SIGTERM, SIGHUP) turned into an exception.
 

@@ -3,11 +3,17 @@
 Used by the demo, ``scripts/compare_mappers.py`` and the tests: relative rotation error over all
 pairs of registered images (independent of the gauge), camera-centre error after a similarity
 alignment (``pycolmap.estimate_sim3d``), focal error, reprojection error.
+
+In the package's layers it sits beside the pipeline, not in it: it imports only ``scene/`` (and
+the utilities), and only the top (``controllers/``, ``report.py``, ``cli.py``) imports it
+(tests/test_layers.py).
 """
 
 from __future__ import annotations
 
 import numpy as np
+
+from .scene.camera import mean_focal_length
 
 
 def _poses_by_name(rec) -> dict[str, tuple[np.ndarray, np.ndarray, float]]:
@@ -18,9 +24,7 @@ def _poses_by_name(rec) -> dict[str, tuple[np.ndarray, np.ndarray, float]]:
         pose = im.cam_from_world()
         R = pose.rotation.matrix()
         c = -R.T @ pose.translation
-        cam = rec.camera(im.camera_id)
-        f = float(np.mean([cam.params[i] for i in cam.focal_length_idxs()]))
-        out[im.name] = (R, c, f)
+        out[im.name] = (R, c, mean_focal_length(rec.camera(im.camera_id)))
     return out
 
 

@@ -4,13 +4,20 @@
 
     report_dir/report.html
     report_dir/admm_convergence.png    (a) mean σ7/σ6 over triplets per ADMM iteration + residuals
-    report_dir/view_graph.png          (b) view graph and the triplet cover (the paper's Fig. 1)
+    report_dir/view_graph.png          (b) view graph, the triplet cover (the paper's Fig. 1) and
+                                           the pairs that contradict the model
     report_dir/reprojection_error.png  (c) reprojection errors after projective and metric BA
     report_dir/top_down.png            (d) cameras and points seen from above
     report_dir/efns.png                (e) Gold-Standard RMS per pair, COLMAP's F against EFNS
+    report_dir/verification.png        (f) per pair, the share of its matches that agree with
+                                           the model; per image, its matches in contradicting
+                                           pairs
 
+The result is read as the mapper builds it (``ModelResult`` and its stage results); only the
+stages that can be switched off (``metric``, ``verification``, ``upgrade``) may be ``None``.
 The folder is written beside its final place and renamed, so a report is complete or absent.
-A figure whose data is missing (EFNS off, no model, ...) is skipped with a note in the HTML.
+A figure whose data is missing (EFNS off, verification off, no model, ...) is skipped with a
+note in the HTML.
 
 matplotlib is an optional extra (``pip install 'gpsfm-colmap[report]'``); it is imported only
 here, lazily, and drawn with the Agg canvas directly (no pyplot, no global backend state).
@@ -28,13 +35,17 @@ import tempfile
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from .errors import UserError
-from .io.model_writer import publish_folder
+from .io.model_writer import folder_mode, publish_folder
 from .log import logger
+
+if TYPE_CHECKING:  # the report is imported lazily by the mapper; no import cycle at run time
+    from .controllers.mapper import MapperResult, ModelResult, VerificationStage
+    from .processors.verification import PairCheck, VerificationResult
 
 REPORT_NAME = "report.html"
 #: At most this many 3-D points are drawn in the top-down view (a random subsample).
@@ -43,8 +54,13 @@ MAX_POINTS_DRAWN = 20_000
 MAX_LABELLED_IMAGES = 40
 #: At most this many models get a panel of their own in the top-down view.
 MAX_TOP_DOWN_PANELS = 3
+#: At most this many models get a row of their own in the verification figure.
+MAX_VERIFICATION_PANELS = 3
+#: At most this many contradicting pairs are listed per model in the HTML.
+MAX_PAIRS_LISTED = 10
 
-_MATPLOTLIB_MESSAGE = "The report needs matplotlib: pip install 'gpsfm-colmap[report]'."
+_MATPLOTLIB_MESSAGE = ("The report (--report_path) needs matplotlib, which is not installed: "
+                       "pip install 'gpsfm-colmap[report]' (nothing was written).")
 _MODEL_COLOURS = ("tab:blue", "tab:orange", "tab:green", "tab:purple", "tab:brown", "tab:olive",
                   "tab:cyan", "tab:pink")
 
@@ -67,8 +83,13 @@ class FigureEntry:
 # matplotlib, lazily
 
 
-def _require_matplotlib() -> Any:
-    """matplotlib's ``Figure`` class with the Agg canvas, or :class:`UserError` if it is missing."""
+def require_matplotlib() -> Any:
+    """matplotlib's ``Figure`` class with the Agg canvas, or :class:`UserError` if it is missing.
+
+    Called before a run that is to write a report (``reconstruct(report_path=...)``), so that a
+    missing matplotlib is found before anything runs or is written, and again by
+    :func:`write_report`.
+    """
     try:
         importlib.import_module("matplotlib")
         figure = importlib.import_module("matplotlib.figure")
@@ -87,56 +108,49 @@ def _new_figure(Figure: Any, figsize: tuple[float, float]) -> Any:
 
 
 # ---------------------------------------------------------------------------------------------
-# defensive access to the result
+# reading the result
 
 
-def _models(result: Any) -> list[Any]:
-    return list(getattr(result, "models", None) or [])
+def _image_name(result: MapperResult, image_id: int) -> str:
+    im = result.data.images.get(int(image_id))
+    return im.name if im is not None else f"image {image_id}"
 
 
-def _images(result: Any) -> dict[int, Any]:
-    return dict(getattr(getattr(result, "data", None), "images", None) or {})
+def _names(result: MapperResult) -> dict[int, str]:
+    return {int(i): im.name for i, im in result.data.images.items()}
 
 
-def _image_name(result: Any, image_id: int) -> str:
-    im = _images(result).get(int(image_id))
-    return str(getattr(im, "name", f"image {image_id}"))
-
-
-def _pairs(result: Any) -> list[Any]:
-    return list(getattr(getattr(result, "data", None), "pairs", None) or [])
-
-
-def images_not_placed(result: Any) -> dict[int, str]:
+def images_not_placed(result: MapperResult) -> dict[int, str]:
     """image_id -> why, for every database image in no model.
 
     ``result.unplaced`` first; then images the metric BA deregistered
-    (``metric_info['deregistered_image_ids']``); then any other image in no model.
+    (``ModelResult.metric.deregistered_image_ids``) and images the verification removed
+    (``ModelResult.verification.removed_image_ids``); then any other image in no model.
     """
-    reasons = {int(i): str(why) for i, why in (getattr(result, "unplaced", None) or {}).items()}
+    reasons = {int(i): str(why) for i, why in result.unplaced.items()}
     placed: set[int] = set()
-    for m in _models(result):
-        info = getattr(m, "metric_info", None) or {}
-        for i in info.get("deregistered_image_ids", None) or []:
-            reasons.setdefault(int(i), "removed by the metric bundle adjustment (bogus camera or "
-                                       "too few observations)")
-        rec = getattr(m, "reconstruction", None)
-        if rec is not None:
-            placed.update(int(i) for i in rec.reg_image_ids())
-    if _models(result):
-        for i in _images(result):
-            if i not in placed:
+    for m in result.models:
+        if m.metric is not None:
+            for i in m.metric.deregistered_image_ids:
+                reasons.setdefault(int(i), "removed by the metric bundle adjustment (bogus "
+                                           "camera or too few observations)")
+        if m.verification is not None:
+            for i in m.verification.removed_image_ids:
+                reasons.setdefault(int(i), "removed by the verification (its verified pairs "
+                                           "contradict its placement)")
+        placed.update(int(i) for i in m.reconstruction.reg_image_ids())
+    if result.models:
+        for i in result.data.images:
+            if int(i) not in placed:
                 reasons.setdefault(int(i), "in no model (no reason recorded)")
     return {i: why for i, why in sorted(reasons.items()) if i not in placed}
 
 
-def _as_array(x: Any, dtype: Any = float) -> np.ndarray:
-    if x is None:
-        return np.zeros(0, dtype=dtype)
-    try:
-        return np.asarray(x, dtype=dtype)
-    except (TypeError, ValueError):
-        return np.zeros(0, dtype=dtype)
+def _verification_status(m: ModelResult) -> str:
+    """'verified', 'FAILED' or 'not checked' (verification off)."""
+    if m.verification is None:
+        return "not checked"
+    return "verified" if m.verified else "FAILED"
 
 
 def _focal_length(cam: Any) -> float:
@@ -191,21 +205,17 @@ def metric_reprojection_errors(rec: Any) -> np.ndarray:
 # (a) ADMM convergence
 
 
-def plot_admm_convergence(result: Any, Figure: Any, path: Path) -> str:
+def plot_admm_convergence(result: MapperResult, Figure: Any, path: Path) -> str:
     curves = []
-    for k, m in enumerate(_models(result)):
-        hist = getattr(getattr(m, "projective", None), "admm_history", None) or {}
-        sigma = _as_array(hist.get("sigma_ratio"))
+    for k, m in enumerate(result.models):
+        hist = m.projective.admm_history
+        sigma = np.asarray(hist["sigma_ratio"], float)
         if sigma.size == 0:
             continue
-        it_sigma = _as_array(hist.get("sigma_iteration"))
-        if it_sigma.size != sigma.size:
-            it_sigma = np.arange(1, sigma.size + 1, dtype=float)
-        primal, dual = _as_array(hist.get("primal")), _as_array(hist.get("dual"))
-        it = _as_array(hist.get("iteration"))
-        n_res = max(primal.size, dual.size)
-        if it.size != n_res:
-            it = np.arange(1, n_res + 1, dtype=float)
+        it_sigma = np.asarray(hist["sigma_iteration"], float)
+        primal = np.asarray(hist["primal"], float)
+        dual = np.asarray(hist["dual"], float)
+        it = np.asarray(hist["iteration"], float)
         curves.append((k, it_sigma, sigma, it, primal, dual))
     if not curves:
         raise FigureSkipped("no model has an ADMM history (no triplet was optimised)")
@@ -245,12 +255,16 @@ def plot_admm_convergence(result: Any, Figure: Any, path: Path) -> str:
 # (b) view graph and triplet cover
 
 
-def plot_view_graph(result: Any, Figure: Any, path: Path) -> str:
+def _contradicting_pairs(m: ModelResult) -> list[PairCheck]:
+    """The pairs that disagree with the model in its final verification (none when off)."""
+    return [] if m.verification is None else m.verification.final.disagreeing_pairs
+
+
+def plot_view_graph(result: MapperResult, Figure: Any, path: Path) -> str:
     from matplotlib.collections import LineCollection, PolyCollection
 
-    pairs = _pairs(result)
-    images = _images(result)
-    ids = set(images)
+    pairs = result.data.pairs
+    ids = {int(i) for i in result.data.images}
     for p in pairs:
         ids.update((int(p.image_id1), int(p.image_id2)))
     if not pairs or len(ids) < 2:
@@ -261,35 +275,44 @@ def plot_view_graph(result: Any, Figure: Any, path: Path) -> str:
 
     fig = _new_figure(Figure, (7.5, 7.5))
     ax = fig.subplots()
-    inliers = np.array([float(getattr(p, "num_inliers", 1)) for p in pairs])
+    inliers = np.array([float(p.num_inliers) for p in pairs])
     width = 0.3 + 2.7 * inliers / max(inliers.max(), 1.0)
     segs = [(pos[int(p.image_id1)], pos[int(p.image_id2)]) for p in pairs]
     ax.add_collection(LineCollection(segs, linewidths=width, colors="0.45",
                                      alpha=0.5 if len(pairs) < 500 else 0.2, zorder=1))
     n_triplets = []
-    for k, m in enumerate(_models(result)):
-        proj = getattr(m, "projective", None)
-        trip = _as_array(getattr(proj, "triplets", None), dtype=np.int64).reshape(-1, 3)
-        view_ids = _as_array(getattr(m, "image_ids", None), dtype=np.int64)
-        if trip.size == 0 or view_ids.size == 0 or trip.max() >= view_ids.size:
-            n_triplets.append(0)
-            continue
-        polys = [[pos[int(view_ids[v])] for v in t] for t in trip
-                 if all(int(view_ids[v]) in pos for v in t)]
-        colour = _MODEL_COLOURS[k % len(_MODEL_COLOURS)]
-        ax.add_collection(PolyCollection(polys, facecolors=colour, edgecolors=colour, alpha=0.18,
-                                         linewidths=0.8, zorder=2))
+    for k, m in enumerate(result.models):
+        trip = np.asarray(m.projective.triplets, dtype=np.int64).reshape(-1, 3)
+        view_ids = np.asarray(m.image_ids, dtype=np.int64)
+        polys = [[pos[int(view_ids[v])] for v in t] for t in trip]
+        if polys:
+            colour = _MODEL_COLOURS[k % len(_MODEL_COLOURS)]
+            ax.add_collection(PolyCollection(polys, facecolors=colour, edgecolors=colour,
+                                             alpha=0.18, linewidths=0.8, zorder=2))
         n_triplets.append(len(polys))
+    # The pairs each model's final verification found contradicting it.
+    bad = [c for m in result.models for c in _contradicting_pairs(m)]
+    if bad:
+        ax.add_collection(LineCollection(
+            [(pos[int(c.image_id1)], pos[int(c.image_id2)]) for c in bad], colors="red",
+            linewidths=1.4, linestyles="dashed", zorder=2.5,
+            label=f"pairs that contradict the model ({len(bad)})"))
+    failing = {int(i) for m in result.models if m.verification is not None
+               for i in m.verification.final.failed_image_ids}
     unplaced = set(images_not_placed(result))
     xy = np.array([pos[i] for i in order])
     red = np.array([i in unplaced for i in order])
     ax.scatter(xy[~red, 0], xy[~red, 1], s=30, c="tab:blue", zorder=3, label="placed")
     if red.any():
         ax.scatter(xy[red, 0], xy[red, 1], s=45, c="red", marker="X", zorder=4, label="not placed")
+    if failing:
+        f_xy = np.array([pos[i] for i in order if i in failing])
+        ax.scatter(f_xy[:, 0], f_xy[:, 1], s=160, facecolors="none", edgecolors="red",
+                   linewidths=1.5, zorder=4, label="placed, but its pairs contradict it")
     if len(order) <= MAX_LABELLED_IMAGES:
         for i in order:
             ax.annotate(_image_name(result, i), 1.08 * pos[i], fontsize=7, ha="center",
-                        va="center", color="red" if i in unplaced else "black")
+                        va="center", color="red" if i in unplaced or i in failing else "black")
     ax.set_xlim(-1.3, 1.3)
     ax.set_ylim(-1.3, 1.3)
     ax.set_aspect("equal")
@@ -298,25 +321,34 @@ def plot_view_graph(result: Any, Figure: Any, path: Path) -> str:
     ax.set_title(f"view graph: {len(order)} images, {len(pairs)} usable pairs; "
                  f"triplet cover: {sum(n_triplets)} triplets")
     fig.savefig(path)
+    if bad or failing:
+        contradict = (f" Red dashed lines: the {len(bad)} pair(s) that contradict the model "
+                      "(most of their matches disagree with the relative pose of the two "
+                      "cameras in the model, final verification).")
+        if failing:
+            contradict += (f" Red rings: the {len(failing)} image(s) that fail the "
+                           "verification.")
+    elif any(m.verification is not None for m in result.models):
+        contradict = " No pair contradicts the model (final verification)."
+    else:
+        contradict = " The model was not verified (--verify 0)."
     return (f"Images on a circle (by name), lines = the {len(pairs)} usable verified pairs "
             f"(width ∝ inliers), filled triangles = the triplets of the cover that ADMM "
             f"optimised "
             f"({', '.join(f'model {k}: {n}' for k, n in enumerate(n_triplets)) or 'none'}); "
-            f"images not placed (red): {int(red.sum())}.")
+            f"images not placed (red ✕): {int(red.sum())}." + contradict)
 
 
 # ---------------------------------------------------------------------------------------------
 # (c) reprojection error histograms
 
 
-def plot_reprojection_errors(result: Any, Figure: Any, path: Path) -> str:
+def plot_reprojection_errors(result: MapperResult, Figure: Any, path: Path) -> str:
     proj_err, metric_err = [], []
-    for m in _models(result):
-        r = _as_array(getattr(getattr(m, "projective", None), "obs_residual_px", None))
+    for m in result.models:
+        r = np.asarray(m.projective.obs_residual_px, float).ravel()
         proj_err.append(r[np.isfinite(r)])
-        rec = getattr(m, "reconstruction", None)
-        if rec is not None:
-            metric_err.append(metric_reprojection_errors(rec))
+        metric_err.append(metric_reprojection_errors(m.reconstruction))
     proj = np.concatenate(proj_err) if proj_err else np.zeros(0)
     metric = np.concatenate(metric_err) if metric_err else np.zeros(0)
     if proj.size == 0 and metric.size == 0:
@@ -371,10 +403,9 @@ def _top_down_basis(R: np.ndarray, centres: np.ndarray, points: np.ndarray) -> n
     return Vt[:2]
 
 
-def plot_top_down(result: Any, Figure: Any, path: Path, seed: int = 0) -> str:
-    models = [(k, m.reconstruction) for k, m in enumerate(_models(result))
-              if getattr(m, "reconstruction", None) is not None
-              and m.reconstruction.num_reg_images() > 0]
+def plot_top_down(result: MapperResult, Figure: Any, path: Path, seed: int = 0) -> str:
+    models = [(k, m.reconstruction) for k, m in enumerate(result.models)
+              if m.reconstruction.num_reg_images() > 0]
     if not models:
         raise FigureSkipped("no model was reconstructed")
     shown = models[:MAX_TOP_DOWN_PANELS]
@@ -423,7 +454,7 @@ def plot_top_down(result: Any, Figure: Any, path: Path, seed: int = 0) -> str:
 # (e) EFNS before / after
 
 
-def _colmap_rms(result: Any) -> np.ndarray:
+def _colmap_rms(result: MapperResult) -> np.ndarray:
     """Gold-Standard RMS (px) of COLMAP's F on each usable pair's inliers (the 'before')."""
     from .estimators.efns import gold_standard_residuals
 
@@ -436,12 +467,12 @@ def _colmap_rms(result: Any) -> np.ndarray:
     return np.array(out)
 
 
-def plot_efns(result: Any, Figure: Any, path: Path) -> str:
-    efns = getattr(result, "efns", None) or {}
-    after = _as_array(efns.get("rms_after"))
+def plot_efns(result: MapperResult, Figure: Any, path: Path) -> str:
+    efns = result.efns  # refine_fundamental_matrices' summary ({} when the mapper made none)
+    after = np.asarray(efns["rms_after"] if efns else [], float)
     if after.size == 0:
         raise FigureSkipped("EFNS was not run (use_efns off) or refined no pair")
-    before = _as_array(efns.get("rms_before"))
+    before = np.asarray(efns["rms_before"], float)
     note = ""
     if before.size != after.size:
         try:  # the mapper did not record them: COLMAP's F on the same inliers
@@ -473,6 +504,144 @@ def plot_efns(result: Any, Figure: Any, path: Path) -> str:
 
 
 # ---------------------------------------------------------------------------------------------
+# (f) verification: per-pair agreement
+
+
+def _pair_panel(ax: Any, stage: VerificationStage) -> tuple[int, int]:
+    """Left panel: every checked pair, its matches (x, log) against its agreement (y).
+    Returns (contradicting pairs, pairs) of the final check."""
+    from matplotlib.ticker import PercentFormatter
+
+    v = stage.final
+    opt = v.options
+    if stage.first is not stage.final and stage.first.pairs:  # the check before the repair
+        ax.scatter([p.num_matches for p in stage.first.pairs],
+                   [p.agreement for p in stage.first.pairs], s=34, facecolors="none",
+                   edgecolors="0.55", linewidths=0.8, zorder=2,
+                   label="first check (before the repair)")
+    n = np.array([p.num_matches for p in v.pairs], float)
+    a = np.array([p.agreement for p in v.pairs], float)
+    twisted = np.array([p.twisted for p in v.pairs], bool)
+    ok = a >= opt.min_pair_agreement
+    for sel, colour, label in ((ok & ~twisted, "tab:green", "agree with the model"),
+                               (~ok & ~twisted, "tab:red", "contradict the model")):
+        if sel.any():
+            ax.scatter(n[sel], a[sel], s=18, c=colour, alpha=0.75, zorder=3,
+                       label=f"{label} ({int(sel.sum())})")
+    if twisted.any():
+        ax.scatter(n[twisted], a[twisted], s=60, marker="X", zorder=4,
+                   c=np.where(ok[twisted], "tab:green", "tab:red"), edgecolors="k",
+                   linewidths=0.5,
+                   label=f"points behind a camera ({int(twisted.sum())})")
+    ax.axhline(opt.min_pair_agreement, color="k", ls="--", lw=1,
+               label=f"threshold {100 * opt.min_pair_agreement:.0f} %")
+    if not v.pairs and not stage.first.pairs:
+        ax.text(0.5, 0.5, "no pair was checked", ha="center", va="center",
+                transform=ax.transAxes)
+    else:
+        ax.set_xscale("log")
+    ax.set_ylim(-0.04, 1.06)
+    ax.yaxis.set_major_formatter(PercentFormatter(1.0))
+    ax.set(xlabel="inlier matches of the pair (log scale)",
+           ylabel="its matches that agree with the model")
+    ax.grid(True, which="both", alpha=0.3)
+    # Below the axes: the pairs sit near 0 % and 100 %, a legend inside would hide them.
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.15), ncol=2)
+    return int((~ok).sum()), len(v.pairs)
+
+
+def _image_panel(ax: Any, result: MapperResult, stage: VerificationStage
+                 ) -> tuple[int, int]:
+    """Right panel: per image, the share of its matches in contradicting pairs.
+    Returns (failed, suspect but not failed) images of the final check."""
+    from matplotlib.patches import Patch
+    from matplotlib.ticker import PercentFormatter
+
+    v = stage.final
+    opt = v.options
+    repaired = stage.first is not stage.final
+    ids = set(v.images) | (set(stage.first.images) if repaired else set())
+    order = sorted(ids, key=lambda i: (_image_name(result, i), i))
+    x = np.arange(len(order))
+    failed = set(v.failed_image_ids)
+    suspect = set(v.suspect_image_ids) - failed
+    flagged = set(stage.removed_image_ids) | set(stage.replaced_image_ids)
+    colour = ["tab:red" if i in failed else "tab:orange" if i in suspect else "tab:blue"
+              for i in order]
+    height = [v.images[i].disagreement if i in v.images else 0.0 for i in order]
+    ax.bar(x, height, color=colour, width=0.8, zorder=2)
+    handles = [Patch(color="tab:blue", label="supported by its pairs"),
+               Patch(color="tab:orange", label="suspect (most of its matches contradict)"),
+               Patch(color="tab:red", label="failed (no verified triplet supports it)")]
+    if repaired:
+        first = [(k, stage.first.images[i].disagreement) for k, i in enumerate(order)
+                 if i in stage.first.images]
+        handles.append(ax.scatter([k for k, _ in first], [d for _, d in first], marker="_",
+                                  s=150, c="k", zorder=3, label="first check (before the repair)"))
+    handles.append(ax.axhline(opt.max_image_disagreement, color="k", ls="--", lw=1,
+                              label=f"threshold {100 * opt.max_image_disagreement:.0f} %"))
+    if len(order) <= MAX_LABELLED_IMAGES:
+        ax.set_xticks(x)
+        ax.set_xticklabels([_image_name(result, i) for i in order], rotation=90, fontsize=6)
+        for label, i in zip(ax.get_xticklabels(), order):
+            if i in failed or i in suspect or i in flagged:
+                label.set_color("red")
+    else:
+        ax.set_xticks([])
+        ax.set_xlabel(f"{len(order)} images, by name")
+    ax.set_xlim(-0.6, len(order) - 0.4)
+    ax.set_ylim(0, 1.42)  # headroom for the legend
+    ax.set_yticks(np.linspace(0, 1, 6))
+    ax.yaxis.set_major_formatter(PercentFormatter(1.0))
+    ax.set_ylabel("its matches in pairs that contradict the model")
+    ax.grid(True, axis="y", alpha=0.3)
+    ax.legend(handles=handles, fontsize=7, loc="upper center", ncol=2)
+    return len(failed), len(suspect)
+
+
+def plot_verification(result: MapperResult, Figure: Any, path: Path) -> str:
+    checked = [(k, m) for k, m in enumerate(result.models) if m.verification is not None]
+    if not checked:
+        raise FigureSkipped("no model was verified (verification off: --verify 0)"
+                            if result.models else "no model was reconstructed")
+    shown = checked[:MAX_VERIFICATION_PANELS]
+    fig = _new_figure(Figure, (12.0, 4.8 * len(shown)))
+    axes = fig.subplots(len(shown), 2, squeeze=False, gridspec_kw={"width_ratios": (1, 1.25)})
+    parts = []
+    for (ax1, ax2), (k, m) in zip(axes, shown):
+        stage = m.verification
+        v = stage.final
+        n_bad, n_pairs = _pair_panel(ax1, stage)
+        n_failed, n_suspect = _image_panel(ax2, result, stage)
+        status = "verified" if m.verified else "FAILED verification"
+        ax1.set_title(f"model {k} ({status}): {n_bad} of {n_pairs} pairs contradict the model",
+                      fontsize=10)
+        ax2.set_title(f"model {k}: per image, {n_failed} failed, {n_suspect} suspect",
+                      fontsize=10)
+        parts.append(f"model {k}: {status}, {100 * v.model_agreement:.0f} % of the matches "
+                     f"agree, {n_bad} of {n_pairs} pairs contradict the model, {n_failed} "
+                     "image(s) fail")
+    fig.savefig(path)
+    opt = shown[0][1].verification.final.options
+    more = (f" ({len(checked) - len(shown)} smaller model(s) not drawn)"
+            if len(checked) > len(shown) else "")
+    first = ("Grey circles and black ticks: the first check, before the images that failed it "
+             "were placed again or removed. "
+             if any(m.verification.first is not m.verification.final for _, m in shown) else "")
+    return ("Each verified pair of a model's images checked against the model. Left: x = its "
+            "inlier matches (log scale), y = the share of them that agree with the model "
+            f"(within {opt.max_epipolar_error_px:g} px of the epipolar geometry of the two "
+            "cameras' relative pose in the model, and in front of both cameras). Green pairs "
+            "agree; red ones, below the dashed line, contradict the model; ✕: pairs whose "
+            "matches fit the epipolar geometry but lie behind a camera (a camera turned about "
+            "the baseline). Right: per image, the share of its matches that lie in pairs that "
+            "contradict the model; red: failed (in no verified triplet: its placement is not "
+            "supported), orange: suspect (above the dashed line). A right model can have a few "
+            "contradicting pairs (pairs matched on repeated structure); a misplaced camera has "
+            "most of its pairs among them. " + first + "; ".join(parts) + more + ".")
+
+
+# ---------------------------------------------------------------------------------------------
 # HTML
 
 FigureFunction = Callable[[Any, Any, Path], str]
@@ -483,6 +652,7 @@ FIGURES: list[tuple[str, str, str, FigureFunction]] = [
     ("reprojection", "Reprojection error", "reprojection_error.png", plot_reprojection_errors),
     ("top_down", "Cameras and points, top-down", "top_down.png", plot_top_down),
     ("efns", "EFNS fundamental matrices", "efns.png", plot_efns),
+    ("verification", "Verification: per-pair agreement", "verification.png", plot_verification),
 ]
 
 _CSS = """
@@ -516,44 +686,176 @@ def _table(header: list[str], rows: list[list[str]], left: int = 1) -> str:
     return "\n".join(out)
 
 
-def _html(result: Any, figures: list[FigureEntry]) -> str:
+def _pct(x: float) -> str:
+    return f"{100 * x:.0f} %"
+
+
+def _pairs_table(v: VerificationResult, names: dict[int, str]) -> str:
+    """The strongest pairs of ``v`` that contradict the model."""
+    rows = []
+    for p in v.disagreeing_pairs[:MAX_PAIRS_LISTED]:
+        rows.append([_e(names.get(p.image_id1, p.image_id1)),
+                     _e(names.get(p.image_id2, p.image_id2)), str(p.num_matches),
+                     _pct(p.agreement), _pct(p.epipolar_agreement), _fmt(p.median_error_px, 1),
+                     "points behind a camera (a camera turned about the baseline)"
+                     if p.twisted else ""])
+    return _table(["image 1", "image 2", "matches", "agree with the model",
+                   "fit its epipolar geometry", "median epipolar error (px)", "note"], rows,
+                  left=2)
+
+
+def _image_outcome(i: int, stage: VerificationStage) -> str:
+    first, final = stage.first, stage.final
+    out = []
+    if i in stage.replaced_image_ids:
+        out.append("placed again by absolute pose")
+    if i in stage.removed_image_ids:
+        out.append("removed from the model")
+    if i in final.failed_image_ids:
+        if first is not final:
+            out.append("fails the final check")
+        elif not final.model_supported:
+            out.append("fails; left in the model (the model as a whole is not supported, so "
+                       "nothing was repaired)")
+        else:
+            out.append("fails")
+    elif i in final.suspect_image_ids:
+        out.append("suspect in the final check")
+    return "; ".join(out) or "kept (supported by its pairs in the final check)"
+
+
+def _verification_html(result: MapperResult, k: int, m: ModelResult) -> list[str]:
+    """Per model: the verification, the upgrade choice and the self-calibration."""
+    names = _names(result)
+    out = [f"<h3>Model {k}</h3>"]
+    stage = m.verification
+    if stage is None:
+        out.append("<p>Verification: <b>not checked</b> (verification off: --verify 0).</p>")
+    else:
+        v = stage.final
+        opt = v.options
+        n_matches = sum(p.num_matches for p in v.pairs)
+        line = (f"Verification: <b>{'verified' if m.verified else 'FAILED'}</b>: "
+                f"{_pct(v.model_agreement)} of the {n_matches} matches between its images "
+                f"agree with the model ({len(v.pairs)} pairs and {v.num_images} images "
+                f"checked; {len(v.disagreeing_pairs)} pairs contradict the model).")
+        if not m.verified:
+            if not v.model_supported:
+                line += (" The model as a whole is not supported by its pairs (under "
+                         f"{_pct(opt.min_model_agreement)} of the matches agree, or under "
+                         f"{_pct(opt.min_verified_fraction)} of its images are in verified "
+                         "triplets).")
+            if v.failed_image_ids:
+                line += (f" {len(v.failed_image_ids)} image(s) fail: "
+                         + _e(", ".join(names.get(i, str(i)) for i in v.failed_image_ids))
+                         + ".")
+            line += (" A model that fails is not written (unless --write_unverified 1), and "
+                     "the mapper's exit status is 3.")
+        out.append(f"<p>{line}</p>")
+        listed = list(dict.fromkeys(
+            [*stage.first.suspect_image_ids, *v.suspect_image_ids, *stage.replaced_image_ids,
+             *stage.removed_image_ids]))
+        if listed:
+            rows = []
+            for i in listed:
+                check = stage.first.images.get(i)
+                check = v.images.get(i) if check is None else check
+                state = ("failed: no verified triplet supports it"
+                         if i in stage.first.failed_image_ids else
+                         "suspect: most of its matches contradict the model"
+                         if i in stage.first.suspect_image_ids else "passed")
+                rows.append([_e(names.get(i, str(i))), str(i),
+                             _pct(check.disagreement) if check is not None else "–",
+                             _e(state), _e(_image_outcome(i, stage))])
+            out.append("<p>Images that failed the verification, or were placed again or "
+                       "removed by it:</p>")
+            out.append(_table(["image", "id", "its matches in contradicting pairs (first check)",
+                               "first check", "outcome"], rows, left=5))
+        if v.disagreeing_pairs:
+            more = (f" ({MAX_PAIRS_LISTED} of {len(v.disagreeing_pairs)} shown)"
+                    if len(v.disagreeing_pairs) > MAX_PAIRS_LISTED else "")
+            out.append(f"<p>Strongest pairs that contradict the model{more}"
+                       + (" (a right model can have some: pairs matched on repeated "
+                          "structure)" if m.verified else "") + ":</p>")
+            out.append(_pairs_table(v, names))
+        if stage.first is not v and stage.first.disagreeing_pairs:
+            out.append("<p>Before the repair (first check), the strongest pairs that "
+                       f"contradicted the model ({_pct(stage.first.model_agreement)} of the "
+                       "matches agreed then):</p>")
+            out.append(_pairs_table(stage.first, names))
+
+    up = m.upgrade
+    if up is not None and len(up.candidates) > 1:
+        rows = [[str(j), _e(c.method), f"{c.explained} / {up.core_observations}",
+                 _pct(c.explained / max(up.core_observations, 1)),
+                 "chosen" if j == up.chosen else ""]
+                for j, c in enumerate(up.candidates)]
+        out.append(f"<p>Metric upgrade: {len(up.candidates)} candidates were tried (the "
+                   "self-calibration was not reliable, so the images decided); each was "
+                   "refined by a metric BA on the core tracks and scored by the core "
+                   "observations it explains (within the filter threshold). "
+                   + ("The chosen one explains more than half of them."
+                      if up.explains_core else
+                      "<b>None explains half of them</b>: the metric upgrade is doubtful.")
+                   + "</p>")
+        out.append(_table(["candidate", "method", "core observations explained", "share",
+                           "chosen"], rows, left=2))
+    sc = m.self_calibration
+    focal = ", ".join(f"{float(f):.1f}" for f in np.atleast_1d(sc.focal))
+    out.append(f"<p>Self-calibration: {_e(sc.method or 'unnamed')}, "
+               + ("reliable" if sc.reliable else
+                  "<b>not reliable</b> (its calibration constraints did not fit, or points lay "
+                  "behind the cameras)")
+               + f"; focal length(s) {_e(focal)} px"
+               + (f"; {len(sc.alternatives)} alternative upgrade(s)" if sc.alternatives else "")
+               + ".</p>")
+    return out
+
+
+def _html(result: MapperResult, figures: list[FigureEntry]) -> str:
     from . import __version__
 
-    data = getattr(result, "data", None)
-    n_total = len(_images(result))
+    n_total = len(result.data.images)
     body = ["<h1>gpsfm-colmap report</h1>",
-            f"<p>Database: <code>{_e(getattr(data, 'path', '?'))}</code><br>"
+            f"<p>Database: <code>{_e(result.data.path)}</code><br>"
             f"Written {_e(_dt.datetime.now().isoformat(timespec='seconds'))} by gpsfm-colmap "
             f"{_e(__version__)}.</p>"]
 
     body.append("<h2>Models</h2>")
     rows = []
-    for k, m in enumerate(_models(result)):
-        rec = getattr(m, "reconstruction", None)
-        if rec is None:
-            continue
-        s = model_statistics(rec, n_total)
+    for k, m in enumerate(result.models):
+        s = model_statistics(m.reconstruction, n_total)
         rows.append([str(k), f"{s['registered']} / {s['total']}", str(s["points"]),
                      str(s["observations"]), _fmt(s["mean_track_length"], 2),
                      _fmt(s["mean_reprojection_error"]),
-                     _e(", ".join(f"{f:.1f}" for f in s["focal_lengths"]))])
+                     _e(", ".join(f"{f:.1f}" for f in s["focal_lengths"])),
+                     _verification_status(m)])
     if rows:
         body.append(_table(["model", "images registered / total", "points", "observations",
                             "mean track length", "mean reprojection error (px)",
-                            "focal length(s) (px)"], rows))
+                            "focal length(s) (px)", "verification"], rows))
+        if not all(m.verified for m in result.models):
+            body.append("<p class='note'>A model that FAILED verification is not written "
+                        "unless --write_unverified 1; the output folders OUT/0, OUT/1, ... "
+                        "then number only the verified models (the numbers here count every "
+                        "model).</p>")
     else:
         body.append("<p class='note'>No model was reconstructed.</p>")
 
-    efns = getattr(result, "efns", None) or {}
-    if efns.get("pairs"):
-        body.append(f"<p>EFNS: {_e(efns.get('refined', 0))} of {_e(efns['pairs'])} pairs "
-                    f"refined, {_e(efns.get('fallback', 0))} kept COLMAP's F.</p>")
+    efns = result.efns
+    if efns and efns["pairs"]:
+        body.append(f"<p>EFNS: {_e(efns['refined'])} of {_e(efns['pairs'])} pairs "
+                    f"refined, {_e(efns['fallback'])} kept COLMAP's F.</p>")
 
-    times = dict(getattr(result, "times", None) or {})
-    if times:
+    if result.models:
+        body.append("<h2>Verification and metric upgrade</h2>")
+        for k, m in enumerate(result.models):
+            body.extend(_verification_html(result, k, m))
+
+    if result.times:
         body.append("<h2>Time per stage</h2>")
         body.append(_table(["stage", "seconds"],
-                           [[_e(k), f"{float(v):.2f}"] for k, v in times.items()]))
+                           [[_e(k), f"{float(v):.2f}"] for k, v in result.times.items()]))
 
     unplaced = images_not_placed(result)
     body.append(f"<h2>Images not placed ({len(unplaced)})</h2>")
@@ -614,11 +916,12 @@ def prepare_report_path(report_dir: str | os.PathLike) -> Path:
     return d
 
 
-def write_report(result: Any, report_dir: str | os.PathLike) -> Path:
+def write_report(result: MapperResult, report_dir: str | os.PathLike) -> Path:
     """Write ``report_dir/report.html`` and its PNG figures; returns the HTML file's path.
 
-    ``result`` is a :class:`~gpsfm_colmap.controllers.mapper.MapperResult` (its fields are read
-    defensively).  Figures without data are skipped with a note.  The folder is assembled in a
+    ``result`` is the :class:`~gpsfm_colmap.controllers.mapper.MapperResult` of
+    :func:`~gpsfm_colmap.controllers.mapper.run_mapper`.  Figures without data are skipped with
+    a note.  The folder is assembled in a
     temporary folder beside ``report_dir`` and renamed into place: an earlier report there is
     replaced, and an interrupted run leaves the old report (or none), never half of one.
 
@@ -626,7 +929,7 @@ def write_report(result: Any, report_dir: str | os.PathLike) -> Path:
         UserError: matplotlib is missing, or ``report_dir`` is unusable (see
             :func:`prepare_report_path`).
     """
-    Figure = _require_matplotlib()
+    Figure = require_matplotlib()
     final = prepare_report_path(report_dir)
     parent = final.parent
     tmp = Path(tempfile.mkdtemp(prefix=f".{final.name}.tmp-", dir=parent))
@@ -646,7 +949,7 @@ def write_report(result: Any, report_dir: str | os.PathLike) -> Path:
                 entries.append(FigureEntry(key, title, None,
                                            f"it could not be drawn ({type(e).__name__}: {e})"))
         (tmp / REPORT_NAME).write_text(_html(result, entries), encoding="utf-8")
-        os.chmod(tmp, 0o755)  # mkdtemp makes it 0700
+        os.chmod(tmp, folder_mode())  # mkdtemp makes it 0700; the umask decides, as mkdir
         publish_folder(tmp, final)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)

@@ -32,11 +32,14 @@ import scipy.optimize
 import scipy.sparse
 
 from gpsfm_colmap.estimators import projective_ba as pba
+from gpsfm_colmap.estimators.linalg import normalize_rows
 from gpsfm_colmap.estimators.projective_ba import ProjectiveBAOptions, projective_bundle_adjustment
 from gpsfm_colmap.estimators.triangulation import triangulate_tracks
 
-SHARED = Path(__file__).resolve().parents[2] / "shared"
-
+REPO = Path(__file__).resolve().parents[1]
+SHARED = REPO.parent / "shared"
+sys.path.insert(0, str(REPO / "tests"))  # the tests' synthetic scenes
+from synthetic import normal_height, random_unit_intrinsics, ring_cameras  # noqa: E402
 
 # ----------------------------------------------------------------------------------------------
 # Problems
@@ -46,16 +49,7 @@ SHARED = Path(__file__).resolve().parents[2] / "shared"
 def synthetic_problem(n=34, m=9099, vis=0.21, sigma=1e-3, outliers=0.01, start=0.01, seed=0):
     """Cameras on an arc around unit-scale points, random projective frame, noisy start."""
     rng = np.random.default_rng(seed)
-    P = []
-    for a in np.linspace(0, 0.8 * np.pi, n):
-        c = np.array([6 * np.cos(a), 6 * np.sin(a), 0.5 * rng.normal()])
-        z = -c / np.linalg.norm(c)
-        x = np.cross([0.0, 0.0, 1.0], z)
-        x /= np.linalg.norm(x)
-        R = np.stack([x, np.cross(z, x), z])
-        K = np.array([[1 + 0.2 * rng.random(), 0, 0.05], [0, 1 + 0.2 * rng.random(), -0.03], [0, 0, 1]])
-        P.append(K @ np.hstack([R, -R @ c[:, None]]))
-    P = np.array(P)
+    P = ring_cameras(n, rng, span=0.8 * np.pi, K=random_unit_intrinsics(), height=normal_height)
     X = np.hstack([rng.normal(size=(m, 3)), np.ones((m, 1))])
     V = rng.random((n, m)) < vis
     V[:3, V.sum(0) < 3] = True
@@ -96,7 +90,8 @@ def olsson_problem(name: str):
     P = np.full((n, 3, 4), np.nan)
     P[0], P[1] = np.eye(3, 4), np.c_[ex @ F, e]
     for i in range(2, n):
-        X, ok = triangulate_tracks(P, view, track, xy, n_tracks, obs_mask=np.isfinite(P[:, 0, 0])[view])
+        X, ok = triangulate_tracks(P, view, track, xy, n_tracks,
+                                   obs_mask=np.isfinite(P[:, 0, 0])[view])
         sel = np.flatnonzero((view == i) & ok[track])
         Xi, u = X[track[sel]], xy[sel]
         A = np.zeros((2 * len(sel), 12))
@@ -118,12 +113,12 @@ def scipy_bundle_adjustment(P0, X0, view, track, xy, delta, ftol, jac="analytic"
     (The camera-scale directions are null directions of the Jacobian, as in our LM; trf's
     lsmr solves take the minimum-norm step there.)"""
     n = len(P0)
-    P0 = pba._normalize_rows(P0.reshape(n, 12)).reshape(n, 3, 4)
+    P0 = normalize_rows(P0.reshape(n, 12)).reshape(n, 3, 4)
     finite = np.all(np.isfinite(X0), axis=1)
     keep = finite[track]
     view, track, xy = view[keep], track[keep], xy[keep]
     tracks, tl = np.unique(track, return_inverse=True)
-    X0 = pba._normalize_rows(X0[tracks])
+    X0 = normalize_rows(X0[tracks])
     m, k = len(tracks), len(view)
     d = pba._obs_delta(delta, view)
     C = pba._tangent_bases(X0)  # (m, 4, 3)
@@ -222,12 +217,14 @@ def run(problem: dict, scipy_jac: str, with_scipy: bool) -> None:
                                        opts.function_tolerance, scipy_jac)
     print(f"scipy: {sec:8.3f} s  cost {res.cost:.6g}  "
           f"nfev {res.nfev} njev {res.njev} status {res.status}  (jac {scipy_jac})")
-    print(f"ratio scipy / ours: {sec / ours:.1f}x   final cost ours / scipy: {info.final_cost / res.cost:.6f}")
+    print(f"ratio scipy / ours: {sec / ours:.1f}x   "
+          f"final cost ours / scipy: {info.final_cost / res.cost:.6f}")
 
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--dataset", default="House", help="Olsson .mat stem in ../shared/data/olsson ('' to skip)")
+    ap.add_argument("--dataset", default="House",
+                    help="Olsson .mat stem in ../shared/data/olsson ('' to skip)")
     ap.add_argument("--scipy-jac", choices=["analytic", "2-point"], default="analytic")
     ap.add_argument("--no-scipy", action="store_true")
     ap.add_argument("--views", type=int, default=34)
@@ -235,7 +232,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     # warm up BLAS / LAPACK (their first call costs ~1 s, once per process)
     small = synthetic_problem(n=5, m=50)
-    projective_bundle_adjustment(small["P0"], small["X0"], small["view"], small["track"], small["xy"])
+    projective_bundle_adjustment(small["P0"], small["X0"], small["view"], small["track"],
+                                 small["xy"])
     run(synthetic_problem(n=args.views, m=args.points), args.scipy_jac, not args.no_scipy)
     if args.dataset:
         if (SHARED / "data" / "olsson" / f"{args.dataset}.mat").exists():

@@ -30,13 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-from gpsfm_colmap.estimators.efns import (
-    EFNSOptions,
-    efns_fundamental,
-    efns_fundamental_batch,
-    eight_point,
-    gold_standard_refine,
-)
+from gpsfm_colmap.estimators.efns import EFNSOptions, efns_fundamental, efns_fundamental_batch
+from gpsfm_colmap.estimators.reference import eight_point, gold_standard_refine
 from gpsfm_colmap.log import logger
 
 F0 = 600.0

@@ -13,17 +13,21 @@ over all pairs of images: median and max).  Corruption modes:
                first image paired with the keypoint of the second closest to its epipolar line,
                kept within 2 px): a wrong pair that looks right, like a repeated-texture mismatch.
 
-The reader excludes pairs whose matches disagree with their own F (``ReadOptions.
-min_consistent_fraction``), which catches ``F`` and ``matches``; ``--no_reader_check`` turns that
-off to show what the global stage (triplet consistency pruning, robust BA) does alone.  ``both``
-is never caught by the reader.
+The pair filter excludes pairs whose matches disagree with their own F (``PairFilterOptions.
+min_consistent_fraction``, gpsfm_colmap.processors.pair_filter), which catches ``F`` and
+``matches``; ``--no_reader_check`` turns that off to show what the global stage (triplet
+consistency pruning, robust BA) does alone.  ``both`` is never caught by the filter.
 
     python scripts/outlier_experiment.py                      # both scenes, all modes
     python scripts/outlier_experiment.py --scenes synthetic --csv out.csv
     python scripts/outlier_experiment.py --fractions 0 0.1 0.3 --modes both
 
 "Breaks" = no model, fewer than 90 % of the images registered, a median rotation error above
-2 degrees, or a maximum above 10 degrees (a camera badly misplaced).  The database given is never modified (only copies are corrupted).
+2 degrees, or a maximum above 10 degrees (a camera badly misplaced).  ``exit`` is the status the
+command line would give: 0 a model written as a success, 2 no model, 3 the model failed
+verification (not written).  "WRONG WITH EXIT 0" marks a model with a rotation error above
+5 degrees written as a success — the outcome verification exists to prevent.  The database given is
+never modified (only copies are corrupted).
 """
 
 from __future__ import annotations
@@ -120,7 +124,7 @@ def _run(db: Path, truth, reader_check: bool, seed: int) -> dict:
 
     opts = MapperOptions(seed=seed)
     if not reader_check:
-        opts.read.min_consistent_fraction = 0.0
+        opts.pair_filter.min_consistent_fraction = 0.0
     t0 = time.perf_counter()
     try:
         result = run_mapper(db, opts)
@@ -128,17 +132,26 @@ def _run(db: Path, truth, reader_check: bool, seed: int) -> dict:
         kind = "" if isinstance(e, UserError) else f"{type(e).__name__}: "
         return {"registered": 0, "models": 0, "rot_median_deg": float("nan"),
                 "rot_max_deg": float("nan"), "seconds": time.perf_counter() - t0,
-                "note": (kind + str(e))[:90]}
+                "exit": 2 if isinstance(e, UserError) else 1, "note": (kind + str(e))[:90]}
     seconds = time.perf_counter() - t0
     if not result.models:
         return {"registered": 0, "models": 0, "rot_median_deg": float("nan"),
-                "rot_max_deg": float("nan"), "seconds": seconds, "note": "no model"}
-    acc = compare_to_ground_truth(result.models[0].reconstruction, truth)
+                "rot_max_deg": float("nan"), "seconds": seconds, "exit": 2, "note": "no model"}
+    m = result.models[0]
+    acc = compare_to_ground_truth(m.reconstruction, truth)
     excluded = sum(v for k, v in result.data.excluded.items() if "disagree" in k)
+    notes = [f"{excluded} pairs excluded by the pair filter"] if excluded else []
+    if m.verification is not None and (m.verification.replaced_image_ids or
+                                       m.verification.removed_image_ids):
+        notes.append(f"verification re-placed {len(m.verification.replaced_image_ids)}, "
+                     f"removed {len(m.verification.removed_image_ids)}")
+    if not m.verified:
+        notes.append("failed verification")
+    # the CLI's exit status: 3 when the model failed verification (it is then not written)
     return {"registered": int(acc["registered"]), "models": len(result.models),
             "rot_median_deg": float(acc["rot_median_deg"]),
             "rot_max_deg": float(acc["rot_max_deg"]), "seconds": seconds,
-            "note": f"{excluded} pairs excluded by the reader" if excluded else ""}
+            "exit": 0 if m.verified else 3, "note": "; ".join(notes)}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -185,9 +198,10 @@ def main(argv: list[str] | None = None) -> int:
                     _single_file_copy(FOUNTAIN / "database.db", tmp / "fountain.db"),
                     pycolmap.Reconstruction(str(FOUNTAIN / "gt")))
         header = (f"{'scene':13s} {'mode':8s} {'frac':>5s} {'try':>3s} {'pairs':>5s} {'reg':>7s} "
-                  f"{'rot med':>8s} {'rot max':>8s} {'time':>6s}  note")
+                  f"{'rot med':>8s} {'rot max':>8s} {'time':>6s} {'exit':>4s}  note")
         print(header)
         print("-" * len(header))
+        silent_wrong = 0
         for scene, (base, truth) in scenes.items():
             n_images = truth.num_reg_images()
             for mode in args.modes:
@@ -204,15 +218,21 @@ def main(argv: list[str] | None = None) -> int:
                                   r["rot_median_deg"] > 2.0 or r["rot_max_deg"] > 10.0)
                         if broken and broke_at is None:
                             broke_at = frac
+                        # a wrong model (rotation max > 5°) with exit 0: never acceptable
+                        silent = r["exit"] == 0 and not (r["rot_max_deg"] <= 5.0)
+                        silent_wrong += silent
                         row = dict(scene=scene, mode=mode, fraction=frac, trial=trial,
-                                   corrupted_pairs=n, images=n_images, **r, broken=broken)
+                                   corrupted_pairs=n, images=n_images, **r, broken=broken,
+                                   wrong_with_exit_0=silent)
                         rows.append(row)
                         print(f"{scene:13s} {mode:8s} {frac:5.2f} {trial:3d} {n:5d} "
                               f"{r['registered']:3d}/{n_images:<3d} {r['rot_median_deg']:8.3f} "
-                              f"{r['rot_max_deg']:8.3f} {r['seconds']:6.1f}  "
+                              f"{r['rot_max_deg']:8.3f} {r['seconds']:6.1f} {r['exit']:4d}  "
+                              f"{'WRONG WITH EXIT 0 ' if silent else ''}"
                               f"{'BROKEN ' if broken else ''}{r['note']}", flush=True)
                 print(f"{scene:13s} {mode:8s} breaks at fraction: "
                       f"{broke_at if broke_at is not None else '> ' + str(max(args.fractions))}")
+        print(f"wrong models with exit 0: {silent_wrong}")
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     if args.csv:

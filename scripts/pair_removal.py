@@ -8,10 +8,17 @@ fraction of its verified pairs removed.
 
 For every scene, fraction and seed a COPY of ``../shared/data/strecha/<scene>/database.db`` loses
 that fraction of its ``two_view_geometries`` rows (seeded), the mapper runs on it, and the model
-is compared with the ground truth.  A run succeeds when every image is registered, the median
-relative rotation error is below 1 degree and the largest below 5 degrees (no misplaced camera).
-The input database is never modified.  Prints one line per failure and one summary per scene and
-fraction (successes, median and largest time, median rotation error).
+is compared with the ground truth.  Each run ends one of four ways:
+
+* ``right``: a model (exit 0) with every image registered, the median relative rotation error
+  below 1 degree and the largest below 5 degrees (no misplaced camera);
+* ``incomplete``: a right model (exit 0) that lacks some images (they are reported as not placed);
+* ``flagged``: no model written as a success — the mapper failed verification or found nothing
+  it could trust, and said so (a non-zero exit on the command line);
+* ``WRONG``: a model that is wrong, written with exit 0 — the outcome that must never happen.
+
+The input database is never modified.  Prints one line per run that is not right and one
+summary per scene and fraction (outcomes, median and largest time, median rotation error).
 """
 
 from __future__ import annotations
@@ -32,7 +39,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import pycolmap  # noqa: E402
 
 from gpsfm_colmap.controllers.mapper import reconstruct  # noqa: E402
-from gpsfm_colmap.errors import UserError  # noqa: E402
+from gpsfm_colmap.errors import UnverifiedModelError, UserError  # noqa: E402
 from gpsfm_colmap.evaluation import compare_to_ground_truth  # noqa: E402
 from gpsfm_colmap.io.database import copy_database  # noqa: E402
 from gpsfm_colmap.log import logger  # noqa: E402
@@ -76,7 +83,7 @@ def main(argv=None) -> int:
             return 2
         gt = pycolmap.Reconstruction(str(DATA / scene / "gt"))
         for fraction in args.fractions:
-            ok, times, rot = 0, [], []
+            outcomes, times, rot = {"right": 0, "incomplete": 0, "flagged": 0, "WRONG": 0}, [], []
             for seed in range(args.first_seed, args.first_seed + args.seeds):
                 with tempfile.TemporaryDirectory() as tmp:
                     db, kept = thinned_copy(src, Path(tmp), fraction, seed)
@@ -84,27 +91,31 @@ def main(argv=None) -> int:
                     try:
                         models = reconstruct(db)
                         why = ""
-                    except UserError as e:
+                    except (UnverifiedModelError, UserError) as e:  # a non-zero exit
                         models, why = {}, str(e)
                     dt = time.perf_counter() - t0
                 acc = compare_to_ground_truth(models[0], gt) if models else {}
-                good = bool(models) and acc["registered"] == gt.num_reg_images() and \
-                    acc["rot_median_deg"] < 1.0 and acc["rot_max_deg"] < 5.0
-                ok += good
+                accurate = bool(models) and acc["rot_median_deg"] < 1.0 and \
+                    acc["rot_max_deg"] < 5.0
+                good = accurate and acc["registered"] == gt.num_reg_images()
+                outcome = ("flagged" if not models else "right" if good else
+                           "incomplete" if accurate else "WRONG")
+                outcomes[outcome] += 1
                 times.append(dt)
                 rot.append(acc.get("rot_median_deg", np.nan))
                 row = dict(scene=scene, fraction=fraction, seed=seed, pairs=kept,
-                           success=int(good), seconds=round(dt, 3),
+                           success=int(good), outcome=outcome, seconds=round(dt, 3),
                            registered=acc.get("registered", 0),
                            rot_median_deg=acc.get("rot_median_deg", np.nan),
                            rot_max_deg=acc.get("rot_max_deg", np.nan))
                 rows.append(row)
                 if not good:
-                    print(f"  fail: {scene} fraction {fraction} seed {seed}: {kept} pairs, "
+                    print(f"  {outcome}: {scene} fraction {fraction} seed {seed}: {kept} pairs, "
                           f"{row['registered']:.0f}/{gt.num_reg_images()} registered, rotation "
                           f"median {row['rot_median_deg']:.3g} max {row['rot_max_deg']:.3g} deg"
-                          f"{' (' + why + ')' if why else ''}")
-            print(f"{scene:14s} fraction {fraction:.2f}: {ok}/{args.seeds} succeed, time median "
+                          f"{' (' + why[:300] + ')' if why else ''}")
+            print(f"{scene:14s} fraction {fraction:.2f}: " + ", ".join(
+                f"{n} {k}" for k, n in outcomes.items()) + f" of {args.seeds}; time median "
                   f"{np.median(times):.2f} s (max {np.max(times):.2f}), rotation median "
                   f"{np.nanmedian(rot):.4f} deg")
     if args.csv:

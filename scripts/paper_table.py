@@ -2,6 +2,7 @@
 """Reproduce GPSfM's Table 1 on Olsson-format .mat files.
 
     python scripts/paper_table.py FILE.mat [FILE.mat ...] [--csv OUT.csv] [--sigma]
+    python scripts/paper_table.py FILE.mat ... --huber-px 0.1     # the paper's loss (Huber 0.1 px)
 
 Each file holds ``M`` (2n × N: rows 2i, 2i+1 are the x, y pixel coordinates of the tracks in image
 i, 0 = not seen), ``FN`` (3n × 3n measured n-view fundamental matrix, x_iᵀ F_ij x_j = 0, zero
@@ -96,7 +97,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--sigma", action="store_true", help="also print σ7/σ6 and stage times")
     ap.add_argument("--huber-px", type=float, nargs="+", default=None,
                     help="Huber threshold(s) of the projective BA in pixels (default: "
-                         f"{ProjectiveOptions().loss_scale_px}); several run a continuation")
+                         f"{ProjectiveOptions().loss_scale_px}); several run a continuation; "
+                         "0.1 is the paper's own loss")
     ap.add_argument("-v", "--verbose", action="store_true")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,

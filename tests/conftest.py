@@ -1,16 +1,30 @@
-"""Shared fixtures: the ``../shared`` data beside the repository and synthetic pycolmap databases."""
+"""Shared fixtures: the shared data (``../shared/data`` beside the repository, or
+``$GPSFM_SHARED_DATA``) and synthetic pycolmap databases.  Synthetic camera rings: synthetic.py."""
 
 from __future__ import annotations
 
 import hashlib
+import os
 from pathlib import Path
 
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-SHARED = REPO.parent / "shared"
-DATA = SHARED / "data"
 STRECHA = ["fountain-P11", "Herz-Jesus-P8", "entry-P10"]
+
+
+def _shared_data() -> Path:
+    """The shared data folder: ``$GPSFM_SHARED_DATA`` when set (the ``data`` folder itself, or the
+    ``shared`` folder that holds it), else ``../shared/data`` beside the repository."""
+    env = os.environ.get("GPSFM_SHARED_DATA")
+    if env:
+        p = Path(env).expanduser()
+        return p / "data" if (p / "data").is_dir() else p
+    return REPO.parent / "shared" / "data"
+
+
+#: The one path to the shared data; tests reach it through :func:`shared_path`.
+DATA = _shared_data()
 
 
 def sha256(path: Path) -> str:
@@ -18,16 +32,18 @@ def sha256(path: Path) -> str:
 
 
 def shared_path(*parts: str) -> Path:
-    """A path under ../shared/data, or skip the test with the reason."""
+    """A path under the shared data folder, or skip the test with the reason."""
     p = DATA.joinpath(*parts)
     if not p.exists():
-        pytest.skip(f"shared data not available: {p} is absent (CI lays ../shared beside the clone)")
+        pytest.skip(f"shared data not available: {p} is absent (CI lays ../shared beside the "
+                    "clone; or set GPSFM_SHARED_DATA)")
     return p
 
 
 def make_synthetic_database(path: Path, num_images: int = 8, num_points: int = 200, seed: int = 1,
                             **kw):
-    """A COLMAP 4.x database made by pycolmap.synthesize_dataset; returns the true reconstruction."""
+    """A COLMAP 4.x database made by pycolmap.synthesize_dataset; returns the true
+    reconstruction."""
     import pycolmap
 
     pycolmap.set_random_seed(seed)

@@ -4,8 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from gpsfm_colmap.estimators.admm import (ADMMOptions, admm_rank6, project_rank6,
-                                          triplet_consistency)
+from gpsfm_colmap.estimators.admm import ADMMOptions, admm_rank6, project_rank6, triplet_consistency
 from gpsfm_colmap.scene.nview import NViewMatrix, sigma_ratio
 
 

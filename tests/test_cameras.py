@@ -5,27 +5,23 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from gpsfm_colmap.estimators.cameras import (cameras_from_nview, homography_between,
-                                             register_triplets)
+from gpsfm_colmap.estimators.cameras import (
+    cameras_from_nview,
+    homography_between,
+    register_triplets,
+)
 from gpsfm_colmap.estimators.triangulation import triangulate_tracks
 from gpsfm_colmap.processors.triplet_cover import triplet_graph
 from gpsfm_colmap.scene.nview import NViewMatrix
+from synthetic import ring_cameras
 
 
 def pixel_scene(n: int, seed: int, n_points: int = 60):
     """Cameras K[R|t] on a ring looking at the origin (pixel units) and points around it."""
     rng = np.random.default_rng(seed)
-    K = np.array([[800.0, 0, 320], [0, 800, 240], [0, 0, 1]])
-    P = []
-    for a in np.linspace(0, 1.5 * np.pi, n):
-        c = np.array([6 * np.cos(a), 6 * np.sin(a), rng.uniform(-1, 1)])
-        z = -c / np.linalg.norm(c)
-        x = np.cross([0, 0, 1.0], z)
-        x /= np.linalg.norm(x)
-        R = np.stack([x, np.cross(z, x), z])
-        P.append(K @ np.c_[R, -R @ c])
+    P = ring_cameras(n, rng)
     X = np.c_[rng.uniform(-1, 1, (n_points, 3)), np.ones(n_points)]
-    return np.array(P), X
+    return P, X
 
 
 #: Image normalisation as the pipeline does it (centre, scale ~ 1/std): x_n = N x.

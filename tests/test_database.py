@@ -93,7 +93,8 @@ def test_exclusions_are_counted_by_reason(tmp_path):
     con.execute("UPDATE two_view_geometries SET F=NULL WHERE pair_id=?", (pids[1],))
     nan_F = np.full(9, np.nan).tobytes()
     con.execute("UPDATE two_view_geometries SET F=? WHERE pair_id=?", (nan_F, pids[2]))
-    con.execute("UPDATE two_view_geometries SET F=? WHERE pair_id=?", (np.zeros(9).tobytes(), pids[3]))
+    con.execute("UPDATE two_view_geometries SET F=? WHERE pair_id=?",
+                (np.zeros(9).tobytes(), pids[3]))
     con.execute("UPDATE two_view_geometries SET config=7 WHERE pair_id=?", (pids[4],))
     con.commit()
     con.close()
@@ -123,8 +124,9 @@ def test_damaged_blobs_are_skipped_and_counted(tmp_path):
     con.execute("UPDATE two_view_geometries SET data=? WHERE pair_id=?", (bad.tobytes(), pid))
     con.commit()
     con.close()
-    # the rewritten matches (k, 0) are geometrically wrong: keep the F-consistency check out
-    data = read_database(path, ReadOptions(min_consistent_fraction=0))
+    # the rewritten matches (k, 0) are geometrically wrong: the reader does not check them
+    # against F (processors.pair_filter does, and is not run here)
+    data = read_database(path)
     assert 1 not in data.keypoints
     assert data.problems["keypoint blob of the wrong size"] == 1
     assert data.problems["match index out of range"] == 1

@@ -11,14 +11,11 @@ from gpsfm_colmap.estimators.efns import (
     EFNSOptions,
     efns_fundamental,
     efns_fundamental_batch,
-    eight_point,
     gold_standard_cost,
-    gold_standard_refine,
     optimal_correction,
-    taubin_fundamental,
 )
-
-SHARED = Path(__file__).resolve().parents[2] / "shared"
+from gpsfm_colmap.estimators.reference import eight_point, gold_standard_refine, taubin_fundamental
+from conftest import shared_path
 
 
 def skew(t: np.ndarray) -> np.ndarray:
@@ -195,9 +192,7 @@ def _read_fountain_pairs(db: Path, max_pairs: int = 6):
 
 
 def test_convention_against_colmap_fountain():
-    db = SHARED / "data" / "strecha" / "fountain-P11" / "database.db"
-    if not db.exists():
-        pytest.skip(f"shared data absent: {db} (CI lays ../shared beside the repository)")
+    db = shared_path("strecha", "fountain-P11", "database.db")
     pairs = _read_fountain_pairs(db)
     assert pairs
     Fb, infos = efns_fundamental_batch(

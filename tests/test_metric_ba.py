@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import hashlib
 import shutil
 import types
 from pathlib import Path
@@ -17,6 +16,7 @@ from gpsfm_colmap.estimators.metric_ba import (
     metric_refinement,
 )
 from gpsfm_colmap.estimators.self_calibration import self_calibrate
+from conftest import sha256, shared_path
 
 NOISE_PX = 0.5
 
@@ -88,10 +88,6 @@ def rotation_error_deg(rec, truth):
     E = Re @ Ra @ np.swapaxes(Rt, 1, 2)
     return float(np.degrees(np.arccos(np.clip((np.trace(E, axis1=1, axis2=2) - 1) / 2, -1,
                                               1))).max())
-
-
-def sha256(path):
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
 # ---------------------------------------------------------------------------------------------
@@ -272,18 +268,15 @@ def test_invalid_inputs(tmp_path):
 # ---------------------------------------------------------------------------------------------
 # real data: Strecha Herz-Jesus-P8 (SIFT matches of the shared database, ground-truth poses)
 
-STRECHA = Path(__file__).resolve().parents[2] / "shared" / "data" / "strecha"
-
-
 def test_strecha_self_calibration_and_metric_refinement(tmp_path):
     """gt poses + the database's matches → tracks; projective cameras gt·H → self-calibration
     with the database's camera (SIMPLE_RADIAL, default focal 3686 px, principal point at the
     centre although the truth's is 16 px off) → metric refinement: focal within 0.5 % of the
     truth's (fx + fy) / 2, reprojection error ≤ 0.5 px, the user's database untouched."""
-    scene = STRECHA / "Herz-Jesus-P8"
-    if not (scene / "database.db").exists() or not (scene / "gt" / "cameras.txt").exists():
-        pytest.skip(f"shared Strecha data not found at {scene}")
-    from gpsfm_colmap.estimators.metric_ba import triangulate_from_database
+    scene = shared_path("strecha", "Herz-Jesus-P8")
+    shared_path("strecha", "Herz-Jesus-P8", "database.db")  # skips unless both are there
+    shared_path("strecha", "Herz-Jesus-P8", "gt", "cameras.txt")
+    from gpsfm_colmap.estimators.reference import triangulate_from_database
 
     digest = sha256(scene / "database.db")
     copy = tmp_path / "copy.db"

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from gpsfm_colmap.errors import UserError
-from gpsfm_colmap.scene.nview import (NViewMatrix, fundamental_from_cameras, sigma_ratio,
-                                      theorem1)
+from gpsfm_colmap.estimators.reference import theorem1
+from gpsfm_colmap.scene.nview import NViewMatrix, fundamental_from_cameras, sigma_ratio
 
 
 def random_cameras(n: int, rng: np.random.Generator) -> np.ndarray:

@@ -2,29 +2,18 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pytest
 
 from gpsfm_colmap.estimators import projective_ba as pba
+from gpsfm_colmap.estimators.linalg import normalize_rows
 from gpsfm_colmap.estimators.projective_ba import (
     ProjectiveBAOptions,
     projective_bundle_adjustment,
 )
 from gpsfm_colmap.estimators.triangulation import triangulate_tracks
-
-SHARED = Path(__file__).resolve().parents[2] / "shared"
-
-
-def _look_at(c, rng):
-    z = -c / np.linalg.norm(c)
-    x = np.cross([0.0, 0.0, 1.0], z)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z])
-    K = np.array([[1.0 + 0.2 * rng.random(), 0.0, 0.05], [0, 1.0 + 0.2 * rng.random(), -0.03], [0, 0, 1]])
-    return K @ np.hstack([R, -R @ c[:, None]])
+from conftest import shared_path
+from synthetic import normal_height, random_unit_intrinsics, ring_cameras
 
 
 def _scene(n=10, m=300, sigma=1e-3, seed=0, vis=0.6, at_infinity=0, outliers=0.0):
@@ -33,8 +22,7 @@ def _scene(n=10, m=300, sigma=1e-3, seed=0, vis=0.6, at_infinity=0, outliers=0.0
     Returns P (n,3,4), X (m,4), view, track, xy (noisy), xy_clean, outlier mask.
     """
     rng = np.random.default_rng(seed)
-    P = np.array([_look_at(np.array([6 * np.cos(a), 6 * np.sin(a), rng.normal() * 0.5]), rng)
-                  for a in np.linspace(0, 0.8 * np.pi, n)])
+    P = ring_cameras(n, rng, span=0.8 * np.pi, K=random_unit_intrinsics(), height=normal_height)
     X = np.hstack([rng.normal(size=(m, 3)), np.ones((m, 1))])
     if at_infinity:
         d = rng.normal(size=(at_infinity, 3)) * 0.2 + np.array([-0.5, -1.0, 0.0])
@@ -58,7 +46,8 @@ def _perturb(P, X, scale, seed=1):
     rng = np.random.default_rng(seed)
     Pn = P / np.linalg.norm(P.reshape(len(P), -1), axis=1)[:, None, None]
     Xn = X / np.linalg.norm(X, axis=1, keepdims=True)
-    return Pn + scale * rng.normal(size=P.shape) / np.sqrt(12), Xn + scale * rng.normal(size=X.shape) / 2
+    return (Pn + scale * rng.normal(size=P.shape) / np.sqrt(12),
+            Xn + scale * rng.normal(size=X.shape) / 2)
 
 
 def _cost(P, X, view, track, xy, loss="huber", delta=0.1):
@@ -77,8 +66,8 @@ def test_gradient_and_step_match_dense_normal_equations(dense_camera_limit):
     P, X = _perturb(P, X, 0.01)
     opts = ProjectiveBAOptions(loss="trivial", dense_camera_limit=dense_camera_limit)
     n = len(P)
-    Pn = pba._normalize_rows(P.reshape(n, 12)).reshape(n, 3, 4)
-    Xn = pba._normalize_rows(X)
+    Pn = normalize_rows(P.reshape(n, 12)).reshape(n, 3, 4)
+    Xn = normalize_rows(X)
     st = pba._build_structure(n, Xn, view, track, xy, None)
     Xl = Xn[st.tracks]
     lin = pba._linearize(Pn, Xl, st, opts)
@@ -93,7 +82,8 @@ def test_gradient_and_step_match_dense_normal_equations(dense_camera_limit):
     E = np.eye(N)
     J = np.stack([(resid(h * E[i]) - resid(-h * E[i])) / (2 * h) for i in range(N)], axis=1)
     g = J.T @ resid(np.zeros(N))
-    np.testing.assert_allclose(np.r_[lin.g_c.ravel(), lin.g_p.ravel()], g, atol=1e-7 * np.abs(g).max())
+    np.testing.assert_allclose(np.r_[lin.g_c.ravel(), lin.g_p.ravel()], g,
+                               atol=1e-7 * np.abs(g).max())
     H = J.T @ J
     for i in range(n):
         Hii = H[12 * i:12 * i + 12, 12 * i:12 * i + 12]
@@ -114,7 +104,8 @@ def test_reaches_ground_truth_cost_level(loss):
     P0, X0 = _perturb(P, X, 0.02)
     gt_cost = _cost(P, X, view, track, xy, loss)
     start_cost = _cost(P0, X0, view, track, xy, loss)
-    P1, X1, info = projective_bundle_adjustment(P0, X0, view, track, xy, ProjectiveBAOptions(loss=loss))
+    P1, X1, info = projective_bundle_adjustment(P0, X0, view, track, xy,
+                                                ProjectiveBAOptions(loss=loss))
     assert info.converged and info.initial_cost == pytest.approx(start_cost, rel=1e-9)
     assert info.final_cost == pytest.approx(_cost(P1, X1, view, track, xy, loss), rel=1e-9)
     assert info.final_cost < 1e-2 * start_cost
@@ -150,7 +141,8 @@ def test_huber_is_robust_to_gross_outliers():
 
 def test_cauchy_ignores_gross_outliers_better_than_huber():
     """A redescending loss (the mapper's default): an outlier's weight falls as δ²/r², so the
-    fit on the inliers is at least as good as Huber's, which still gives outliers a constant pull."""
+    fit on the inliers is at least as good as Huber's, which still gives outliers a constant
+    pull."""
     sigma = 1e-3
     P, X, view, track, xy, xy_clean, out = _scene(n=10, m=400, sigma=sigma, seed=5, outliers=0.08)
     P0, X0 = _perturb(P, X, 0.01)
@@ -180,8 +172,8 @@ def test_per_image_huber_delta():
     assert info_a.final_cost == pytest.approx(info_s.final_cost, rel=1e-12)
     d = np.full(len(P), 3e-3)
     d[0] = 1e-5
-    _, _, info_d = projective_bundle_adjustment(P0, X0, view, track, xy,
-                                                ProjectiveBAOptions(huber_delta=d, retriangulate=False))
+    _, _, info_d = projective_bundle_adjustment(
+        P0, X0, view, track, xy, ProjectiveBAOptions(huber_delta=d, retriangulate=False))
     s = np.sum(info_d.residuals**2, axis=1)
     rho, _ = pba._huber(s, d[view], "huber")
     assert info_d.final_cost == pytest.approx(0.5 * rho.sum(), rel=1e-9)
@@ -194,7 +186,8 @@ def test_gauge_random_homography_gives_same_reprojection():
     P1, X1, info1 = projective_bundle_adjustment(P0, X0, view, track, xy)
     rng = np.random.default_rng(7)
     H = np.eye(4) + 0.5 * rng.normal(size=(4, 4))
-    P2, X2, info2 = projective_bundle_adjustment(P0 @ H, np.linalg.solve(H, X0.T).T, view, track, xy)
+    P2, X2, info2 = projective_bundle_adjustment(P0 @ H, np.linalg.solve(H, X0.T).T, view, track,
+                                                 xy)
     assert info2.initial_cost == pytest.approx(info1.initial_cost, rel=1e-8)
     assert info2.final_cost == pytest.approx(info1.final_cost, rel=1e-4)
     np.testing.assert_allclose(info2.residuals, info1.residuals, atol=1e-5)
@@ -212,7 +205,8 @@ def test_points_at_infinity():
     err = np.linalg.norm(_resid(P1, X1, view, track, xy_clean), axis=1)
     assert np.sqrt(np.mean(err**2)) < sigma
     # the points at infinity stay (near) the plane at infinity of the input frame
-    assert np.max(1 - np.abs(np.einsum("ij,ij->i", X1[:40], X[:40])) / np.linalg.norm(X[:40], axis=1)) < 1e-3
+    assert np.max(1 - np.abs(np.einsum("ij,ij->i", X1[:40], X[:40]))
+                  / np.linalg.norm(X[:40], axis=1)) < 1e-3
 
 
 @pytest.mark.parametrize("mode", ["freeze", "reject"])
@@ -273,7 +267,10 @@ def test_zero_depth_observation_gives_no_nan():
 
 
 def _load_olsson(path):
-    """Tracks of an Olsson .mat file, normalised per image: (n, view, track, xy, sd (n,), n_tracks)."""
+    """Tracks of an Olsson .mat file, normalised per image.
+
+    Returns (n, view, track, xy, sd (n,), n_tracks).
+    """
     import scipy.io
 
     M = scipy.io.loadmat(path)["M"]
@@ -320,9 +317,7 @@ def _incremental_projective_start(n, view, track, xy, n_tracks):
 
 def test_shared_olsson_house_runs():
     """Real tracks (House, 672 points × 10 views): BA from a rough start lowers the cost."""
-    path = SHARED / "data" / "olsson" / "House.mat"
-    if not path.exists():
-        pytest.skip(f"shared data not found: {path}")
+    path = shared_path("olsson", "House.mat")
     n, view, track, xy, sd, n_tracks = _load_olsson(path)
     P0, X0 = _incremental_projective_start(n, view, track, xy, n_tracks)
     P1, X1, info = projective_bundle_adjustment(P0, X0, view, track, xy)
@@ -339,11 +334,12 @@ def test_degenerate_inputs_do_not_crash():
     view, track, xy = np.array([0, 1, 2]), np.array([0, 0, 1]), rng.normal(size=(3, 2))
     # every observation masked out: nothing to adjust, inputs back (normalised)
     P1, X1, info = projective_bundle_adjustment(P, X, view, track, xy, obs_mask=np.zeros(3, bool))
-    assert info.iterations == 0 and info.n_observations_used == 0 and info.termination == "no_observations"
+    assert info.iterations == 0 and info.n_observations_used == 0 and \
+        info.termination == "no_observations"
     np.testing.assert_allclose(X1, X / np.linalg.norm(X, axis=1, keepdims=True))
     # no tracks at all
-    _, X2, info2 = projective_bundle_adjustment(P, np.zeros((0, 4)), np.zeros(0, int), np.zeros(0, int),
-                                                np.zeros((0, 2)))
+    _, X2, info2 = projective_bundle_adjustment(P, np.zeros((0, 4)), np.zeros(0, int),
+                                                np.zeros(0, int), np.zeros((0, 2)))
     assert X2.shape == (0, 4) and info2.residuals.shape == (0, 2)
     # all-zero point rows count as "no point" (left out, NaN unless re-triangulated)
     _, X3, _ = projective_bundle_adjustment(P, np.zeros((5, 4)), view, track, xy,
@@ -359,5 +355,5 @@ def test_tangent_bases_orthonormal_complements():
     B = pba._tangent_bases(p)
     assert B.shape == (50, 12, 11)
     assert np.abs(np.einsum("kia,ki->ka", B, p)).max() < 1e-14
-    np.testing.assert_allclose(np.einsum("kia,kib->kab", B, B), np.broadcast_to(np.eye(11), (50, 11, 11)),
-                               atol=1e-14)
+    np.testing.assert_allclose(np.einsum("kia,kib->kab", B, B),
+                               np.broadcast_to(np.eye(11), (50, 11, 11)), atol=1e-14)

@@ -14,13 +14,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gpsfm_colmap.controllers.projective import (ProjectiveOptions, normalization_transforms,
-                                                 projective_reconstruction)
+from gpsfm_colmap.controllers.projective import (
+    ProjectiveOptions,
+    normalization_transforms,
+    projective_reconstruction,
+)
 from gpsfm_colmap.errors import UserError
 from gpsfm_colmap.scene.nview import fundamental_from_cameras
+from conftest import shared_path
+from synthetic import ring_cameras
 
 REPO = Path(__file__).resolve().parents[1]
-OLSSON = Path(__file__).resolve().parents[2] / "shared" / "data" / "olsson"
 SMALL = ["Corridor", "House"]
 ALL = ["Corridor", "House", "Dino_319", "Dino_4983", "Gustav_Vasa", "Jonas_Ahls",
        "Drinking_Fountain", "Nijo", "Park_Gate", "De_Guerre"]
@@ -30,15 +34,7 @@ def synthetic(n=8, n_points=150, noise=0.0, seed=0, missing=0.0):
     """Ring of pixel cameras, points, observations and pixel F's (x_iᵀ F_ij x_j = 0)."""
     rng = np.random.default_rng(seed)
     K = np.array([[700.0, 0, 320], [0, 700, 240], [0, 0, 1]])
-    P = []
-    for a in np.linspace(0, np.pi, n):
-        c = np.array([6 * np.cos(a), 6 * np.sin(a), rng.uniform(-1, 1)])
-        z = -c / np.linalg.norm(c)
-        x = np.cross([0, 0, 1.0], z)
-        x /= np.linalg.norm(x)
-        R = np.stack([x, np.cross(z, x), z])
-        P.append(K @ np.c_[R, -R @ c])
-    P = np.array(P)
+    P = ring_cameras(n, rng, span=np.pi, K=K)
     X = np.c_[rng.uniform(-1.5, 1.5, (n_points, 3)), np.ones(n_points)]
     v, t = np.repeat(np.arange(n), n_points), np.tile(np.arange(n_points), n)
     keep = rng.random(len(v)) >= missing
@@ -146,9 +142,7 @@ def _paper_table():
 def test_olsson_files_run(name):
     if name not in SMALL and not os.environ.get("GPSFM_OLSSON_ALL"):
         pytest.skip("large Olsson file: set GPSFM_OLSSON_ALL=1 (scripts/paper_table.py runs all)")
-    path = OLSSON / f"{name}.mat"
-    if not path.exists():
-        pytest.skip(f"shared data not available: {path} is absent")
+    path = shared_path("olsson", f"{name}.mat")
     pt = _paper_table()
     d = pt.load_olsson(path)
     res = projective_reconstruction(d["F_hat"], d["weights"], d["obs_view"], d["obs_track"],
@@ -159,7 +153,7 @@ def test_olsson_files_run(name):
     # 0.05, that converges slowly: 2e-6 after 1000 iterations); typical ones reach ~1e-10.
     assert np.median(res.triplet_sigma_ratio) < 1e-8
     assert res.triplet_sigma_ratio.max() < 1e-5
-    with open(OLSSON / "paper_table1.csv", newline="") as fh:
+    with open(shared_path("olsson", "paper_table1.csv"), newline="") as fh:
         paper = {r["dataset"]: r for r in csv.DictReader(fh)}[name.replace("_", " ")]
     # Within 5 % of the paper's GPSfM error (the table script reports the exact comparison).
     assert res.mean_reprojection_error_px < 1.05 * float(paper["gpsfm_err_px"])

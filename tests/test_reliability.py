@@ -28,6 +28,7 @@ from gpsfm_colmap import cli
 from gpsfm_colmap.controllers.demo import make_demo_database
 from gpsfm_colmap.io.database import read_database
 from conftest import sha256, shared_path
+from synthetic import look_at
 
 MAXID = 2147483647
 IS_ROOT = hasattr(os, "geteuid") and os.geteuid() == 0
@@ -189,7 +190,7 @@ def test_user_errors_exit_2_with_one_line(base, tmp_path):
     # all cases at once (each is a fresh interpreter; two at a time on two cores)
     procs = {}
     shas = {}
-    for name, (db_args, _, db) in cases.items():
+    for name, (_, _, db) in cases.items():
         shas[name] = sha256(db) if db.is_file() else None
     names = list(cases)
     results = {}
@@ -520,7 +521,7 @@ def test_signal_during_write_is_held_until_models_are_complete(tmp_path, monkeyp
     from gpsfm_colmap.io import model_writer
 
     recs = []
-    for k in range(2):
+    for _ in range(2):
         rec = pycolmap.Reconstruction()
         rec.add_camera(pycolmap.Camera.create_from_model_name(1, "SIMPLE_PINHOLE", 100, 64, 48))
         recs.append(rec)
@@ -588,13 +589,7 @@ def test_locked_database_is_read_once_released(base, tmp_path):
 
 # -- 5. degenerate geometry ------------------------------------------------------------------
 def _look_at(c: np.ndarray, target: np.ndarray) -> np.ndarray:
-    z = target - c
-    z = z / np.linalg.norm(z)
-    x = np.cross([0.0, 1.0, 0.0], z)
-    if np.linalg.norm(x) < 1e-9:
-        x = np.array([1.0, 0.0, 0.0])
-    x /= np.linalg.norm(x)
-    return np.stack([x, np.cross(z, x), z])  # rows: camera axes in world coordinates
+    return look_at(c, target, up=(0.0, 1.0, 0.0))  # rows: camera axes in world coordinates
 
 
 def _skew(t: np.ndarray) -> np.ndarray:

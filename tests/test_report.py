@@ -1,7 +1,8 @@
-"""The diagnostics report: a fake MapperResult around a real pycolmap model."""
+"""The diagnostics report, on the real mapper's result for a small synthetic database."""
 
 from __future__ import annotations
 
+import dataclasses
 import re
 import sys
 from pathlib import Path
@@ -14,11 +15,31 @@ pytest.importorskip("matplotlib")
 pycolmap = pytest.importorskip("pycolmap")
 
 from gpsfm_colmap import report  # noqa: E402
+from gpsfm_colmap.controllers.demo import make_demo_database  # noqa: E402
+from gpsfm_colmap.controllers.mapper import (MapperOptions, UpgradeCandidate,  # noqa: E402
+                                             VerificationStage, run_mapper)
 from gpsfm_colmap.errors import UserError  # noqa: E402
+from gpsfm_colmap.processors.verification import verify_model  # noqa: E402
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 FIGURE_FILES = ["admm_convergence.png", "view_graph.png", "reprojection_error.png",
-                "top_down.png", "efns.png"]
+                "top_down.png", "efns.png", "verification.png"]
+
+
+@pytest.fixture(scope="module")
+def demo_db(tmp_path_factory) -> Path:
+    path = tmp_path_factory.mktemp("report_db") / "database.db"
+    make_demo_database(path, num_images=8, num_points=300, seed=0)
+    return path
+
+
+@pytest.fixture
+def result(demo_db):
+    """A fresh MapperResult (about a second): tests change it in place."""
+    r = run_mapper(demo_db)
+    assert len(r.models) == 1 and r.models[0].reconstruction.num_reg_images() == 8
+    assert r.models[0].verified and r.models[0].verification is not None
+    return r
 
 
 def _synthetic_reconstruction(tmp_path: Path, n_images: int = 8) -> pycolmap.Reconstruction:
@@ -38,44 +59,34 @@ def _synthetic_reconstruction(tmp_path: Path, n_images: int = 8) -> pycolmap.Rec
     return rec
 
 
-def fake_result(tmp_path: Path, efns: bool = True, admm: bool = True) -> SimpleNamespace:
-    rec = _synthetic_reconstruction(tmp_path)
-    placed = sorted(rec.reg_image_ids())
-    unplaced_id = max(placed) + 1
-    image_ids = np.array(placed + [unplaced_id])
-    n = len(image_ids)
-    images = {int(i): SimpleNamespace(image_id=int(i), name=f"img_{int(i):03d}.jpg", camera_id=1)
-              for i in image_ids}
-    pairs = [SimpleNamespace(image_id1=int(a), image_id2=int(b), num_inliers=50 + 10 * k,
-                             pair_id=int(a) * 2147483647 + int(b))
-             for k, (a, b) in enumerate((a, b) for a in image_ids for b in image_ids
-                                        if a < b and (b - a <= 2 or a == image_ids[0]))]
-    triplets = np.array([[v, v + 1, v + 2] for v in range(n - 3)])
-    rng = np.random.default_rng(1)
-    iters = np.arange(1, 201)
-    history = {"iteration": iters.tolist(), "primal": (10.0 ** (-iters / 20)).tolist(),
-               "dual": (10.0 ** (-iters / 30)).tolist(),
-               "sigma_iteration": iters[::10].tolist(),
-               "sigma_ratio": (10.0 ** (-iters[::10] / 15)).tolist()} if admm else {}
-    registered = np.ones(n, bool)
-    registered[-1] = False
-    projective = SimpleNamespace(
-        P=rng.normal(size=(n, 3, 4)), registered=registered, triplets=triplets,
-        admm_history=history, obs_residual_px=np.abs(rng.normal(scale=0.7, size=1000)))
-    model = SimpleNamespace(reconstruction=rec, image_ids=image_ids,
-                            unplaced={unplaced_id: "no valid triplet reaches it"},
-                            projective=projective, metric_info={"deregistered_image_ids": []})
-    efns_summary = {"pairs": len(pairs), "refined": len(pairs), "fallback": 0,
-                    "rms_before": [], "rms_after": []}
-    if efns:
-        before = rng.uniform(0.3, 1.5, size=len(pairs))
-        efns_summary["rms_before"] = before.tolist()
-        efns_summary["rms_after"] = (before * 0.9).tolist()
-    data = SimpleNamespace(images=images, cameras={}, pairs=pairs, path=tmp_path / "database.db")
-    return SimpleNamespace(models=[model], unplaced={unplaced_id: "no valid triplet reaches it"},
-                           times={"read database": 0.1, "EFNS fundamental matrices": 0.5,
-                                  "total": 2.0},
-                           data=data, efns=efns_summary)
+def _rot(axis, deg):
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_rotvec(np.radians(deg) * np.asarray(axis, float)
+                                / np.linalg.norm(axis)).as_matrix()
+
+
+def _pose(rec, image_id):
+    p = rec.image(image_id).cam_from_world()
+    return p.rotation.matrix(), np.asarray(p.translation)
+
+
+def _set_pose(rec, image_id, R, t):
+    im = rec.image(image_id)
+    rec.frame(im.frame_id).set_cam_from_world(
+        im.camera_id, pycolmap.Rigid3d(pycolmap.Rotation3d(R), np.asarray(t, float)))
+
+
+def _twist(rec) -> tuple[int, int]:
+    """Turn the second camera 180° about its baseline with the first (as in
+    test_verification): their pair keeps its epipolar geometry, its points go behind a camera,
+    and the turned camera's other pairs disagree.  Returns (first, turned) image ids."""
+    a, b = sorted(rec.reg_image_ids())[:2]
+    (Ra, ta), (Rb, tb) = _pose(rec, a), _pose(rec, b)
+    ca, cb = -Ra.T @ ta, -Rb.T @ tb
+    Rb2 = Rb @ _rot(cb - ca, 180).T
+    _set_pose(rec, b, Rb2, -Rb2 @ cb)
+    return a, b
 
 
 def _referenced_images(html_path: Path) -> list[Path]:
@@ -83,60 +94,167 @@ def _referenced_images(html_path: Path) -> list[Path]:
     return [html_path.parent / src for src in re.findall(r'<img src="([^"]+)"', text)]
 
 
-def test_report_has_every_figure(tmp_path):
-    result = fake_result(tmp_path)
+def _assert_png(path: Path, min_size: tuple[int, int] = (300, 300)) -> None:
+    """A PNG that decodes, of a figure's size (not an empty canvas)."""
+    from matplotlib.image import imread
+
+    assert path.is_file(), path
+    assert path.read_bytes()[:8] == PNG_SIGNATURE, path
+    img = imread(path)
+    assert img.shape[0] >= min_size[1] and img.shape[1] >= min_size[0], img.shape
+    assert np.ptp(img[..., :3]) > 0.5, path  # something is drawn on it
+
+
+def _section(text: str, heading: str) -> str:
+    """The HTML from ``<h2>heading`` to the next ``<h2>``."""
+    start = text.index(f"<h2>{heading}")
+    end = text.find("<h2>", start + 4)
+    return text[start:end if end >= 0 else len(text)]
+
+
+def _caption(text: str, filename: str) -> str:
+    m = re.search(rf'<img src="{re.escape(filename)}"[^>]*><figcaption>(.*?)</figcaption>',
+                  text, re.S)
+    assert m, filename
+    return m.group(1)
+
+
+def test_report_has_every_figure(result, tmp_path):
     out = report.write_report(result, tmp_path / "rep")
     assert out == tmp_path / "rep" / "report.html" and out.is_file()
     imgs = _referenced_images(out)
     assert sorted(p.name for p in imgs) == sorted(FIGURE_FILES)
     for p in imgs:
-        assert p.is_file(), p
-        assert p.read_bytes()[:8] == PNG_SIGNATURE, p
+        _assert_png(p)
     text = out.read_text(encoding="utf-8")
     assert "Not drawn" not in text
-    # The summary table and the unplaced image with its reason.
+    # The summary table, with the verification status.
     rec = result.models[0].reconstruction
     assert f"{rec.num_reg_images()} / {len(result.data.images)}" in text
-    assert str(rec.num_points3D()) in text
-    assert "no valid triplet reaches it" in text and "img_" in text
+    assert f"<td>{rec.num_points3D()}</td>" in text
+    assert "<td>verified</td>" in text and "FAILED" not in text
     assert "EFNS fundamental matrices" in text
     assert str(result.data.path) in text
+    assert "Every image is in a model." in text
+    verification = _section(text, "Verification")
+    assert "Verification: <b>verified</b>" in verification
+    assert "Self-calibration: " + result.models[0].self_calibration.method in verification
+    assert "No pair contradicts the model" in _caption(text, "view_graph.png")
+    assert "0 of 28 pairs contradict the model" in _caption(text, "verification.png")
     # Written beside and renamed: no temporary folder is left behind.
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["rep", "synthetic.db"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["rep"]
 
 
-def test_missing_data_is_skipped_with_a_note(tmp_path):
-    result = fake_result(tmp_path, efns=False, admm=False)
-    result.models[0].projective.obs_residual_px = None
+def test_failed_verification_names_the_image_and_the_pairs(result, tmp_path):
+    m = result.models[0]
+    a, b = _twist(m.reconstruction)
+    v = verify_model(m.reconstruction, result.data.pairs, result.data.keypoints,
+                     m.verification.final.options)
+    assert not v.passed and v.failed_image_ids == [b]
+    twisted = [p for p in v.disagreeing_pairs if p.twisted]
+    assert [{p.image_id1, p.image_id2} for p in twisted] == [{a, b}]
+    m.verification = VerificationStage(v, v)  # as the mapper leaves a model it cannot repair
+    assert not m.verified
+    out = report.write_report(result, tmp_path / "rep")
+    text = out.read_text(encoding="utf-8")
+    names = {i: im.name for i, im in result.data.images.items()}
+    assert "<td>FAILED</td>" in _section(text, "Models")
+    verification = _section(text, "Verification")
+    assert "Verification: <b>FAILED</b>" in verification
+    assert f"1 image(s) fail: {names[b]}." in verification
+    # the image table: the failed image with its share of contradicting matches
+    row = re.search(rf"<tr><td class=\"l\">{re.escape(names[b])}</td>.*?</tr>", verification)
+    assert row and "no verified triplet supports it" in row.group(0)
+    assert f"{100 * v.images[b].disagreement:.0f} %" in row.group(0)
+    # the strongest contradicting pairs, the twisted one marked
+    pair_rows = re.findall(r"<tr><td class=\"l\">([^<]+)</td><td class=\"l\">([^<]+)</td>"
+                           r"<td>(\d+)</td>.*?</tr>", verification.split("Strongest pairs")[1])
+    assert len(pair_rows) == len(v.disagreeing_pairs) == 7
+    assert all(names[b] in (n1, n2) for n1, n2, _ in pair_rows)
+    assert verification.count("points behind a camera") == 1
+    # the figures say it too
+    _assert_png(out.parent / "verification.png")
+    assert "FAILED verification" in _caption(text, "verification.png")
+    assert "7 of 28 pairs contradict the model" in _caption(text, "verification.png")
+    caption = _caption(text, "view_graph.png")
+    assert "the 7 pair(s) that contradict the model" in caption
+    assert "the 1 image(s) that fail the verification" in caption
+
+
+def test_repaired_images_and_upgrade_candidates(result, tmp_path):
+    m = result.models[0]
+    rec = m.reconstruction
+    good = verify_model(rec, result.data.pairs, result.data.keypoints)
+    bad_id = sorted(rec.reg_image_ids())[3]
+    R, t = _pose(rec, bad_id)
+    _set_pose(rec, bad_id, _rot([0, 1, 0], 25) @ R, t)
+    first = verify_model(rec, result.data.pairs, result.data.keypoints)
+    assert first.failed_image_ids == [bad_id] and good.passed
+    _set_pose(rec, bad_id, R, t)  # placed again by absolute pose: back where it belongs
+    m.verification = VerificationStage(first, good, replaced_image_ids=[bad_id])
+    m.upgrade = dataclasses.replace(
+        m.upgrade, candidates=[UpgradeCandidate("linear_adq", 40),
+                               UpgradeCandidate("focal_grid:1339px", 2300)],
+        chosen=1, core_observations=2400)
+    m.self_calibration = dataclasses.replace(m.self_calibration, reliable=False)
+    out = report.write_report(result, tmp_path / "rep")
+    text = out.read_text(encoding="utf-8")
+    verification = _section(text, "Verification")
+    name = result.data.images[bad_id].name
+    assert "Verification: <b>verified</b>" in verification
+    row = re.search(rf"<tr><td class=\"l\">{re.escape(name)}</td>.*?</tr>", verification)
+    assert row and "placed again by absolute pose" in row.group(0)
+    assert "Before the repair (first check)" in verification
+    assert "linear_adq" in verification and "40 / 2400" in verification
+    assert re.search(r"focal_grid:1339px</td><td>2300 / 2400</td><td>96 %</td><td>chosen",
+                     verification)
+    assert "<b>not reliable</b>" in verification
+    _assert_png(out.parent / "verification.png")
+    assert "first check, before the images that failed it" in _caption(text, "verification.png")
+
+
+def test_missing_data_is_skipped_with_a_note(demo_db, tmp_path):
+    result = run_mapper(demo_db, MapperOptions(use_efns=False, verify=False))
+    m = result.models[0]
+    assert m.verification is None and m.verified
+    m.projective.admm_history = {k: [] for k in m.projective.admm_history}
     out = report.write_report(result, tmp_path / "rep")
     names = sorted(p.name for p in _referenced_images(out))
     assert names == ["reprojection_error.png", "top_down.png", "view_graph.png"]
     text = out.read_text(encoding="utf-8")
-    assert text.count("Not drawn") == 2
+    assert text.count("Not drawn") == 3
     assert "EFNS was not run" in text
+    assert "no model was verified (verification off: --verify 0)" in text
+    assert "<td>not checked</td>" in text
+    assert "The model was not verified" in _caption(text, "view_graph.png")
 
 
-def test_images_not_placed_is_complete(tmp_path):
-    result = fake_result(tmp_path)
-    (missing,) = result.unplaced
-    rec = result.models[0].reconstruction
-    removed = sorted(rec.reg_image_ids())[0]
-    rec.deregister_frame(rec.images[removed].frame_id)
-    result.models[0].metric_info["deregistered_image_ids"] = [removed]
-    result.unplaced = {}  # the mapper forgot the reason: the report still lists the image
+def test_images_not_placed_is_complete(result, tmp_path):
+    m = result.models[0]
+    rec = m.reconstruction
+    by_ba, missing, by_verification = sorted(rec.reg_image_ids())[:3]
+    for i in (by_ba, missing, by_verification):
+        rec.deregister_frame(rec.images[i].frame_id)
+    m.metric.deregistered_image_ids = [by_ba]
+    m.verification.removed_image_ids = [by_verification]
+    result.unplaced = {}  # the mapper forgot the reasons: the report still lists the images
     reasons = report.images_not_placed(result)
-    assert set(reasons) == {removed, missing}
-    assert "metric bundle adjustment" in reasons[removed]
+    assert set(reasons) == {by_ba, missing, by_verification}
+    assert "metric bundle adjustment" in reasons[by_ba]
     assert "no reason recorded" in reasons[missing]
+    assert "verified pairs contradict" in reasons[by_verification]
     text = report.write_report(result, tmp_path / "rep").read_text(encoding="utf-8")
-    assert "Images not placed (2)" in text
+    assert "Images not placed (3)" in text
+    assert "removed from the model" in _section(text, "Verification")
 
 
-def test_result_without_models(tmp_path):
-    result = SimpleNamespace(models=[], unplaced={}, times={}, data=None, efns={})
+def test_result_without_models(result, tmp_path):
+    result = dataclasses.replace(result, models=[])
     out = report.write_report(result, tmp_path / "rep")
-    assert _referenced_images(out) == []
-    assert out.read_text(encoding="utf-8").count("Not drawn") == 5
+    assert sorted(p.name for p in _referenced_images(out)) == ["efns.png", "view_graph.png"]
+    text = out.read_text(encoding="utf-8")
+    assert text.count("Not drawn") == 4
+    assert "No model was reconstructed." in text and "<h2>Verification" not in text
 
 
 def test_metric_reprojection_errors_match_pycolmap(tmp_path):
@@ -149,13 +267,13 @@ def test_metric_reprojection_errors_match_pycolmap(tmp_path):
     assert err.mean() > 0.1  # the perturbation above is visible
 
 
-def test_earlier_report_is_replaced_but_other_files_are_refused(tmp_path, monkeypatch):
-    result = fake_result(tmp_path, efns=False)
+def test_earlier_report_is_replaced_but_other_files_are_refused(result, tmp_path, monkeypatch):
+    efns = result.efns
+    result.efns = {}
     rep = tmp_path / "rep"
     report.write_report(result, rep)
     assert not (rep / "efns.png").exists()
-    result.efns["rms_before"], result.efns["rms_after"] = [1.0] * 5, [0.5] * 5
-    result.data.pairs = result.data.pairs[:5]
+    result.efns = efns
     report.write_report(result, rep)
     assert (rep / "efns.png").is_file()
     other = tmp_path / "models"
@@ -173,7 +291,7 @@ def test_earlier_report_is_replaced_but_other_files_are_refused(tmp_path, monkey
     assert (rep / "efns.png").is_file()
 
 
-def test_interrupted_report_leaves_nothing(tmp_path, monkeypatch):
+def test_interrupted_report_leaves_nothing(result, tmp_path, monkeypatch):
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
@@ -181,11 +299,11 @@ def test_interrupted_report_leaves_nothing(tmp_path, monkeypatch):
     figures[3] = ("top_down", "t", "top_down.png", interrupted)
     monkeypatch.setattr(report, "FIGURES", figures)
     with pytest.raises(KeyboardInterrupt):
-        report.write_report(fake_result(tmp_path), tmp_path / "rep")
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["synthetic.db"]
+        report.write_report(result, tmp_path / "rep")
+    assert list(tmp_path.iterdir()) == []
 
 
-def test_a_broken_figure_does_not_lose_the_report(tmp_path, monkeypatch):
+def test_a_broken_figure_does_not_lose_the_report(result, tmp_path, monkeypatch):
     def broken(result, Figure, path):
         path.write_bytes(b"half")
         raise ValueError("boom")
@@ -193,7 +311,7 @@ def test_a_broken_figure_does_not_lose_the_report(tmp_path, monkeypatch):
     figures = list(report.FIGURES)
     figures[0] = ("admm", "ADMM", "admm_convergence.png", broken)
     monkeypatch.setattr(report, "FIGURES", figures)
-    out = report.write_report(fake_result(tmp_path), tmp_path / "rep")
+    out = report.write_report(result, tmp_path / "rep")
     assert "admm_convergence.png" not in [p.name for p in _referenced_images(out)]
     assert not (out.parent / "admm_convergence.png").exists()
     assert "ValueError: boom" in out.read_text(encoding="utf-8")
@@ -211,7 +329,6 @@ def test_missing_matplotlib_is_a_user_error(tmp_path, monkeypatch):
 def test_mapper_cli_writes_the_report(tmp_path):
     """End to end on a small synthetic database: `gpsfm-colmap mapper ... --report_path R`."""
     from gpsfm_colmap.cli import main
-    from gpsfm_colmap.controllers.demo import make_demo_database
 
     db = tmp_path / "database.db"
     make_demo_database(db, num_images=8, num_points=300, seed=0)
@@ -223,3 +340,4 @@ def test_mapper_cli_writes_the_report(tmp_path):
     assert sorted(p.name for p in imgs) == sorted(FIGURE_FILES)
     for p in imgs:
         assert p.read_bytes()[:8] == PNG_SIGNATURE, p
+    assert "Verification: <b>verified</b>" in html_path.read_text(encoding="utf-8")

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import pycolmap
 import pytest
@@ -14,10 +12,7 @@ from gpsfm_colmap.estimators.self_calibration import (
     rq3,
     self_calibrate,
 )
-
-SHARED = Path(__file__).resolve().parents[2] / "shared"
-STRECHA = SHARED / "data" / "strecha"
-
+from conftest import shared_path
 
 # ---------------------------------------------------------------------------------------------
 # helpers
@@ -286,9 +281,7 @@ def test_far_off_default_focal_and_weak_prior(per_image):
 
 @pytest.mark.parametrize("scene", ["fountain-P11", "Herz-Jesus-P8", "entry-P10"])
 def test_strecha_ground_truth(scene):
-    gt = STRECHA / scene / "gt"
-    if not (gt / "cameras.txt").exists():
-        pytest.skip(f"shared Strecha ground truth not found at {gt}")
+    gt = shared_path("strecha", scene, "gt", "cameras.txt").parent
     rec = pycolmap.Reconstruction(str(gt))
     ids = sorted(rec.images)
     rng = np.random.default_rng(len(ids))

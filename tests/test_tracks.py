@@ -4,14 +4,23 @@ from __future__ import annotations
 
 import numpy as np
 
-from gpsfm_colmap.io.database import Pair, read_database
-from gpsfm_colmap.scene.tracks import build_tracks
+from gpsfm_colmap.io.database import read_database
+from gpsfm_colmap.scene.image_pair import Pair
+from gpsfm_colmap.scene.tracks import TrackOptions, build_tracks
 from gpsfm_colmap.scene.view_graph import ViewGraph
 from conftest import make_synthetic_database
 
 
 def _pair(i, j, m):
     return Pair(i, j, 3, np.eye(3), np.array(m, dtype=np.uint32).reshape(-1, 2))
+
+
+def _track_sets(t):
+    tracks = {}
+    for tr in range(t.n_tracks):
+        sel = t.obs_track == tr
+        tracks[tr] = sorted(zip(t.obs_image_id[sel].tolist(), t.obs_point2D_idx[sel].tolist()))
+    return sorted(tracks.values())
 
 
 def test_hand_made_tracks():
@@ -24,12 +33,8 @@ def test_hand_made_tracks():
         _pair(3, 4, [[3, 0], [4, 0]]),
         _pair(1, 4, [[9, 0]]),
     ]
-    t = build_tracks(kps, pairs)
-    tracks = {}
-    for tr in range(t.n_tracks):
-        sel = t.obs_track == tr
-        tracks[tr] = sorted(zip(t.obs_image_id[sel].tolist(), t.obs_point2D_idx[sel].tolist()))
-    got = sorted(tracks.values())
+    t = build_tracks(kps, pairs, TrackOptions(conflict_aware=False))
+    got = _track_sets(t)
     # {1:0,2:0,3:0}, {1:1,2:1,3:2}, {1:5,2:5}; the conflicting component {3:3,3:4,4:0,1:9} loses
     # its two image-3 observations and keeps {1:9, 4:0}.
     assert got == sorted([
@@ -39,6 +44,16 @@ def test_hand_made_tracks():
         [(1, 9), (4, 0)],
     ])
     assert t.num_conflicting == 1 and t.num_dropped_observations == 2
+    # conflict-aware (the default): the stronger pair (3, 4) unites 3:3 with 4:0 first, the
+    # union of 3:4 with that track is refused (image 3 twice), and 1:9 joins through (1, 4)
+    c = build_tracks(kps, pairs)
+    assert _track_sets(c) == sorted([
+        [(1, 0), (2, 0), (3, 0)],
+        [(1, 1), (2, 1), (3, 2)],
+        [(1, 5), (2, 5)],
+        [(1, 9), (3, 3), (4, 0)],
+    ])
+    assert c.num_refused_unions == 1 and c.num_conflicting == 0
     # coordinates are the keypoints'
     for img, kp, xy in zip(t.obs_image_id, t.obs_point2D_idx, t.obs_xy):
         np.testing.assert_array_equal(xy, kps[img][kp])
@@ -47,8 +62,12 @@ def test_hand_made_tracks():
 
 def test_conflict_that_leaves_one_image_drops_the_track():
     kps = {i: np.zeros((5, 2)) for i in (1, 2)}
-    t = build_tracks(kps, [_pair(1, 2, [[0, 0], [1, 0]])])
+    t = build_tracks(kps, [_pair(1, 2, [[0, 0], [1, 0]])], TrackOptions(conflict_aware=False))
     assert t.n_tracks == 0 and t.num_conflicting == 1
+    # conflict-aware: the first match makes a track, the second is refused
+    c = build_tracks(kps, [_pair(1, 2, [[0, 0], [1, 0]])])
+    assert c.n_tracks == 1 and c.num_refused_unions == 1
+    assert sorted(zip(c.obs_image_id.tolist(), c.obs_point2D_idx.tolist())) == [(1, 0), (2, 0)]
 
 
 def test_synthetic_tracks_match_3d_points(tmp_path):

@@ -10,23 +10,13 @@ from gpsfm_colmap.estimators.triangulation import (
     segment_sum,
     triangulate_tracks,
 )
-
-
-def _look_at(c: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """A 3×4 camera at centre c looking at the origin, random intrinsics."""
-    z = -c / np.linalg.norm(c)
-    x = np.cross([0.0, 0.0, 1.0], z)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z])
-    K = np.array([[1.0 + 0.2 * rng.random(), 0.01, 0.05], [0, 1.0 + 0.2 * rng.random(), -0.03], [0, 0, 1]])
-    return K @ np.hstack([R, -R @ c[:, None]])
+from synthetic import normal_height, random_unit_intrinsics, ring_cameras
 
 
 def _scene(n=8, m=300, seed=0, vis=0.6, at_infinity=0):
     rng = np.random.default_rng(seed)
-    P = np.array([_look_at(np.array([6 * np.cos(a), 6 * np.sin(a), rng.normal() * 0.5]), rng)
-                  for a in np.linspace(0, np.pi, n)])
+    P = ring_cameras(n, rng, span=np.pi, K=random_unit_intrinsics(skew=0.01),
+                     height=normal_height)
     X = np.hstack([rng.normal(size=(m, 3)), np.ones((m, 1))])
     if at_infinity:
         # directions the cameras (on a half circle around +y) all see in front of them
@@ -41,7 +31,8 @@ def _scene(n=8, m=300, seed=0, vis=0.6, at_infinity=0):
 
 def _same_point(A: np.ndarray, B: np.ndarray) -> np.ndarray:
     """|cos| between homogeneous rows (1 = same projective point)."""
-    return np.abs(np.einsum("ij,ij->i", A, B)) / np.linalg.norm(A, axis=1) / np.linalg.norm(B, axis=1)
+    return (np.abs(np.einsum("ij,ij->i", A, B)) / np.linalg.norm(A, axis=1)
+            / np.linalg.norm(B, axis=1))
 
 
 def test_exact_on_noise_free_data():

@@ -5,27 +5,23 @@ from __future__ import annotations
 import numpy as np
 from scipy.sparse.csgraph import connected_components
 
-from gpsfm_colmap.processors.triplet_cover import (TripletCoverOptions, build_triplet_cover,
-                                                   collinearity, max_spanning_forests,
-                                                   point_consistency, triangles,
-                                                   triplet_graph, triplet_track_observations)
+from gpsfm_colmap.processors.triplet_cover import (
+    TripletCoverOptions,
+    build_triplet_cover,
+    collinearity,
+    max_spanning_forests,
+    point_consistency,
+    triangles,
+    triplet_graph,
+    triplet_track_observations,
+)
 from gpsfm_colmap.scene.nview import NViewMatrix
+import synthetic
 
 
 def ring_cameras(n: int, seed: int, line: bool = False) -> np.ndarray:
     """(n, 3, 4) pixel cameras K[R|t] on a ring (or a line) looking at the origin."""
-    rng = np.random.default_rng(seed)
-    K = np.array([[800.0, 0, 320], [0, 800, 240], [0, 0, 1]])
-    P = []
-    for k, a in enumerate(np.linspace(0, 1.5 * np.pi, n)):
-        c = (np.array([-4.0 + 8.0 * k / max(n - 1, 1), -6.0, 0.0]) if line else
-             np.array([6 * np.cos(a), 6 * np.sin(a), rng.uniform(-1, 1)]))
-        z = np.array([0, 1.0, 0]) if line else -c / np.linalg.norm(c)
-        x = np.cross([0, 0, 1.0], z)
-        x /= np.linalg.norm(x)
-        R = np.stack([x, np.cross(z, x), z])
-        P.append(K @ np.c_[R, -R @ c])
-    return np.array(P)
+    return synthetic.ring_cameras(n, np.random.default_rng(seed), line=line)
 
 
 def inputs(P: np.ndarray, pairs: np.ndarray, noise: float = 0.0, seed: int = 0):

@@ -19,7 +19,6 @@ import argparse
 import dataclasses
 import logging
 import os
-import shutil
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -28,19 +27,37 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import UserError
+from ..errors import UnverifiedModelError, UserError
 from ..estimators.efns import EFNSOptions, efns_fundamental_batch
-from ..estimators.metric_ba import (MetricBAOptions, build_reconstruction, bundle_adjust,
-                                   database_cache, metric_refinement, triangulator_options)
+from ..estimators.metric_ba import (
+    MetricBAOptions,
+    build_reconstruction,
+    bundle_adjust,
+    metric_refinement,
+)
+from ..estimators.projective_ba import ProjectiveBAOptions
+from ..estimators.registration import (
+    deregister_images,
+    register_missing_images,
+    relocalize_weak_images,
+)
 from ..estimators.self_calibration import SelfCalibrationOptions, self_calibrate
-from ..estimators.triangulation import triangulate_tracks
-from ..io.database import (DatabaseData, ReadOptions, check_database_path, read_database,
-                           write_sanitized_copy)
+from ..estimators.triangulation import metric_cameras, triangulate_metric
+from ..io.database import (
+    DatabaseData,
+    ReadOptions,
+    check_database_path,
+    check_lock_timeout,
+    read_database,
+    write_sanitized_copy,
+)
 from ..io.model_writer import prepare_output_path, write_models
 from ..log import StageTimer, logger, progress, quiet_pycolmap
+from ..processors.pair_filter import PairFilterOptions, filter_pairs
+from ..processors.verification import VerificationOptions, VerificationResult, verify_model
+from ..scene.camera import mean_focal_length
 from ..scene.tracks import TrackOptions, Tracks, build_tracks
 from ..scene.view_graph import ViewGraph
-from ..estimators.projective_ba import ProjectiveBAOptions
 from .projective import ProjectiveOptions, projective_reconstruction
 
 
@@ -49,6 +66,7 @@ class MapperOptions:
     """All options of the mapper; the nested dataclasses are each stage's own."""
 
     read: ReadOptions = field(default_factory=ReadOptions)
+    pair_filter: PairFilterOptions = field(default_factory=PairFilterOptions)
     tracks: TrackOptions = field(default_factory=TrackOptions)
     #: Re-estimate every pair's F by maximum likelihood (EFNS) before the global stage.
     use_efns: bool = True
@@ -95,6 +113,13 @@ class MapperOptions:
     #: When self-calibration finds no consistent upgrade, also try this many of its other
     #: candidates (each through a metric BA on the core tracks) and keep the best.
     max_upgrade_candidates: int = 8
+    #: Check every model against the verified pairs it came from (processors.verification);
+    #: images no verified triplet supports are placed again by absolute pose or removed.
+    verify: bool = True
+    verification: VerificationOptions = field(default_factory=VerificationOptions)
+    #: Also write models that fail verification (they are never written otherwise, and the
+    #: run exits non-zero either way).
+    write_unverified: bool = False
     #: Components with fewer images are not reconstructed (a triplet needs 3).
     min_model_size: int = 3
     #: A model whose camera centres lie on one line (second / first singular value of the
@@ -117,8 +142,9 @@ class MapperOptions:
         for flag, path, help_text in _CLI_OPTIONS:
             value = _get(default, path)
             if isinstance(value, bool):
+                # COLMAP's form `--flag 1` / `--flag 0`; a bare `--flag` means 1
                 parser.add_argument(f"--{flag}", type=_parse_bool, default=int(value),
-                                    metavar="{0,1}", help=help_text)
+                                    nargs="?", const=1, metavar="{0,1}", help=help_text)
             else:
                 parser.add_argument(f"--{flag}", type=type(value), default=value, help=help_text)
         parser.add_argument("--report_path", default=None,
@@ -139,7 +165,6 @@ class MapperOptions:
             (self.read.min_num_inliers >= 7, "min_num_inliers must be at least 7"),
             (self.min_model_size >= 3, "min_model_size must be at least 3"),
             (0 <= self.seed < 2**32, "seed must be between 0 and 4294967295"),
-            (self.read.lock_timeout_s >= 0, "database_lock_timeout must not be negative"),
             (0 <= self.min_centre_spread < 1, "min_centre_spread must be in [0, 1)"),
             (self.core_tracks_per_image >= 0, "core_tracks_per_image must be 0 or more"),
             (not self.efns.outlier_sigmas or self.efns.outlier_sigmas >= 1,
@@ -149,12 +174,15 @@ class MapperOptions:
             (self.projective.admm.max_iterations >= 1, "admm_max_iterations must be at least 1"),
             (self.metric_ba.filter_max_reproj_error > 0,
              "filter_max_reproj_error must be positive"),
+            (self.verification.max_epipolar_error_px > 0,
+             "verify_max_epipolar_error must be positive"),
             (0 <= self.metric_ba.filter_min_tri_angle < 90,
              "filter_min_tri_angle must be in [0, 90) degrees"),
         ]
         for ok, message in checks:
             if not ok:
                 raise UserError(f"Invalid option: {message}.")
+        check_lock_timeout(self.read.lock_timeout_s)
 
 
 def _parse_bool(s: str) -> bool:
@@ -206,6 +234,12 @@ _CLI_OPTIONS: list[tuple[str, str, str]] = [
      "place images no triplet reached (or the metric BA removed) by absolute pose"),
     ("register_min_inliers", "register_min_inliers",
      "inliers an absolute pose needs to place an image"),
+    ("verify", "verify",
+     "check each model against its verified pairs; re-place or remove images they contradict"),
+    ("verify_max_epipolar_error", "verification.max_epipolar_error_px",
+     "in verification, a match agrees with the model within this epipolar distance (px)"),
+    ("write_unverified", "write_unverified",
+     "also write models that fail verification (the exit status is non-zero either way)"),
     ("overwrite", "overwrite", "replace models already in the output folder"),
     ("write_projective", "write_projective", "also write projective_cameras.txt per model"),
     ("binary", "binary", "write binary (1) or text (0) models"),
@@ -222,8 +256,32 @@ class ModelResult:
     image_ids: np.ndarray  #: (n,) the component's image ids
     unplaced: dict[int, str]  #: image_id -> why it was not placed
     projective: Any = None  #: ProjectiveResult
-    self_calibration: Any = None
-    metric_info: dict = field(default_factory=dict)
+    self_calibration: Any = None  #: SelfCalibrationResult
+    metric: "MetricRefinementResult | None" = None
+    verification: "VerificationStage | None" = None
+    upgrade: "UpgradeChoice | None" = None
+
+    @property
+    def verified(self) -> bool:
+        """Not checked (verification off) counts as verified: nothing contradicts it."""
+        return self.verification is None or self.verification.passed
+
+
+@dataclass
+class VerificationStage:
+    """The verification stage of one model: the check, what it repaired, the final check."""
+
+    first: VerificationResult
+    final: VerificationResult
+    #: Images that failed the first check and were placed again by absolute pose.
+    replaced_image_ids: list[int] = field(default_factory=list)
+    #: Images that failed and were taken out of the model.
+    removed_image_ids: list[int] = field(default_factory=list)
+    seconds: float = 0.0
+
+    @property
+    def passed(self) -> bool:
+        return self.final.passed
 
 
 @dataclass
@@ -244,13 +302,6 @@ def _principal_point(cam) -> np.ndarray:
         if idx:
             return np.array([c.params[i] for i in idx], dtype=np.float64)
     return np.array([cam.width / 2.0, cam.height / 2.0])
-
-
-def _focal(cam) -> float:
-    import pycolmap
-
-    c = pycolmap.Camera(model=cam.model, width=cam.width, height=cam.height, params=cam.params)
-    return float(np.mean([c.params[i] for i in c.focal_length_idxs()]))
 
 
 def refine_fundamental_matrices(
@@ -338,174 +389,6 @@ def select_core_tracks(obs_view: np.ndarray, obs_track: np.ndarray, n_tracks: in
     return sel
 
 
-def relocalize_weak_images(rec, data: DatabaseData, tracks: Tracks, image_ids: np.ndarray,
-                           min_fraction: float) -> list[int]:
-    """Re-localise registered images with few observations left; returns their ids.
-
-    An image is weak when it keeps fewer than ``min_fraction`` × the median fraction of its
-    track observations in ``rec``.  Its pose is estimated again (LO-RANSAC P3P + refinement,
-    pycolmap) from its keypoints whose tracks have a 3-D point in ``rec``, and its
-    observations are replaced by the inliers; the pose is kept only if the inliers outnumber
-    its current observations.
-    """
-    import pycolmap
-
-    if min_fraction <= 0:
-        return []
-    reg = [int(i) for i in image_ids if rec.exists_image(int(i)) and rec.image(int(i)).has_pose]
-    if len(reg) < 3:
-        return []
-    n_track_obs = {i: int((tracks.obs_image_id == i).sum()) for i in reg}
-    kept = {i: rec.image(i).num_points3D for i in reg}
-    frac = np.array([kept[i] / max(n_track_obs[i], 1) for i in reg])
-    weak = [i for i, f in zip(reg, frac) if f < min_fraction * np.median(frac)]
-    fixed = []
-    for i in weak:
-        sel = tracks.obs_image_id == i
-        pid = tracks.obs_track[sel] + 1                      # point3D id = track index + 1
-        k2d = tracks.obs_point2D_idx[sel]
-        has = np.array([rec.exists_point3D(int(p)) for p in pid], bool)
-        if has.sum() < 20:
-            continue
-        pid, k2d = pid[has], k2d[has]
-        xyz = np.array([rec.point3D(int(p)).xyz for p in pid])
-        xy = np.asarray(data.keypoints[i][k2d, :2], np.float64) + 0.0
-        im = rec.image(i)
-        cam = rec.camera(im.camera_id)
-        est = pycolmap.AbsolutePoseEstimationOptions()
-        est.ransac.max_error = 4.0
-        res = pycolmap.estimate_and_refine_absolute_pose(xy, xyz, cam, est)
-        if res is None or int(res["num_inliers"]) <= kept[i]:
-            continue
-        inl = np.asarray(res["inlier_mask"], bool)
-        for k, p2 in enumerate(im.points2D):
-            if p2.has_point3D():
-                rec.delete_observation(i, k)
-        rec.frame(im.frame_id).set_cam_from_world(im.camera_id, res["cam_from_world"])
-        for p, k in zip(pid[inl], k2d[inl]):
-            if rec.exists_point3D(int(p)) and not rec.image(i).points2D[int(k)].has_point3D():
-                rec.add_observation(int(p), pycolmap.TrackElement(i, int(k)))
-        logger.info("image %d re-localised: %d -> %d observations", i, kept[i], int(inl.sum()))
-        fixed.append(i)
-    return fixed
-
-
-def register_missing_images(rec, image_ids: np.ndarray, database_path: str | None,
-                            options: MetricBAOptions, min_inliers: int = 30) -> list[int]:
-    """Place the component's images that are not in the model; returns the placed ids.
-
-    These are images no triplet reached, or that the metric BA removed.  They are registered
-    as COLMAP's incremental mapper registers its next image
-    (``pycolmap.IncrementalMapper.register_next_image``: 2D-3D matches through the
-    database's correspondence graph, LO-RANSAC absolute pose, refinement, at least
-    ``min_inliers`` inliers and a quarter of the matches), then their observations are
-    triangulated.  ``database_path`` must be a temporary copy (pycolmap opens it read-write).
-    The caller bundle-adjusts afterwards.
-    """
-    import pycolmap
-
-    if database_path is None:
-        return []
-    missing = [int(i) for i in image_ids
-               if not (rec.exists_image(int(i)) and rec.image(int(i)).has_pose)]
-    if not missing or rec.num_reg_images() < 2:
-        return []
-    db = pycolmap.Database.open(str(database_path))
-    try:
-        cache = database_cache(db, {db.read_image(int(i)).name for i in image_ids
-                                    if db.exists_image(int(i))})
-    finally:
-        db.close()
-    mapper = pycolmap.IncrementalMapper(cache)
-    mapper.begin_reconstruction(rec)   # adds the cache's images and cameras rec lacks
-    mopts = pycolmap.IncrementalMapperOptions()
-    mopts.abs_pose_max_error = options.filter_max_reproj_error
-    mopts.abs_pose_min_num_inliers = min_inliers
-    mopts.filter_max_reproj_error = options.filter_max_reproj_error
-    mopts.filter_min_tri_angle = options.filter_min_tri_angle
-    mopts.random_seed = options.random_seed
-    topt = triangulator_options(options)
-    placed = []
-    # several passes: an image placed now may carry the points the next one needs
-    for _ in range(3):
-        progress_made = False
-        for i in missing:
-            if i in placed or not rec.exists_image(i):
-                continue
-            try:
-                ok = mapper.register_next_image(mopts, i)
-            except Exception as e:  # pycolmap raises on images it cannot use
-                logger.debug("image %d: registration failed: %s", i, e)
-                ok = False
-            if ok:
-                n_tri = mapper.triangulate_image(topt, i)
-                logger.info("image %d placed by absolute pose (%d observations, %d new)", i,
-                            rec.image(i).num_points3D, n_tri)
-                placed.append(i)
-                progress_made = True
-        if not progress_made or len(placed) == len(missing):
-            break
-    mapper.end_reconstruction(False)
-    for i in missing:
-        if i not in placed:
-            logger.info("image %d could not be placed by absolute pose either", i)
-    return placed
-
-
-def _metric_cameras(rec, image_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """K (n, 3, 3), R (n, 3, 3), t (n, 3) of ``image_ids`` in a pycolmap reconstruction."""
-    K, R, t = [], [], []
-    for image_id in image_ids:
-        im = rec.image(int(image_id))
-        pose = im.cam_from_world()
-        K.append(rec.camera(im.camera_id).calibration_matrix())
-        R.append(pose.rotation.matrix())
-        t.append(pose.translation)
-    return np.array(K), np.array(R), np.array(t)
-
-
-def triangulate_metric(K: np.ndarray, R: np.ndarray, t: np.ndarray, sizes: np.ndarray,
-                       obs_view: np.ndarray, obs_track: np.ndarray, obs_xy: np.ndarray,
-                       n_tracks: int, max_error_px: float, obs_mask: np.ndarray | None = None
-                       ) -> tuple[np.ndarray, np.ndarray]:
-    """Every track triangulated from metric cameras K_i [R_i | t_i].
-
-    Linear (DLT, the projective core's batched triangulation) in image coordinates centred and
-    scaled by max(w, h) for conditioning.  Observations reprojecting worse than ``max_error_px``
-    or behind their camera are dropped and their tracks re-triangulated once.
-
-    Returns X (n_tracks, 3) (NaN where fewer than 2 good observations remain) and
-    obs_ok (n_obs,) bool.
-    """
-    T = np.zeros((len(K), 3, 3))
-    s = sizes.max(axis=1)
-    T[:, 0, 0] = T[:, 1, 1] = 1.0 / s
-    T[:, :2, 2] = -sizes / 2 / s[:, None]
-    T[:, 2, 2] = 1.0
-    P = K @ np.concatenate([R, t[:, :, None]], axis=2)                   # (n, 3, 4)
-    Pn = T @ P
-    xn = (obs_xy - sizes[obs_view] / 2) / s[obs_view, None]
-    obs_ok = np.ones(len(obs_view), bool) if obs_mask is None else np.asarray(obs_mask).copy()
-    X = np.full((n_tracks, 3), np.nan)
-    for _ in range(2):
-        Xh, ok = triangulate_tracks(Pn, obs_view, obs_track, xn, n_tracks, obs_mask=obs_ok)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            X = Xh[:, :3] / Xh[:, 3:4]
-        X[~ok | ~np.isfinite(X).all(axis=1)] = np.nan
-        proj = np.einsum("kij,kj->ki", P[obs_view], np.c_[X[obs_track], np.ones(len(obs_view))])
-        with np.errstate(divide="ignore", invalid="ignore"):
-            err = np.linalg.norm(proj[:, :2] / proj[:, 2:3] - obs_xy, axis=1)
-        good = (proj[:, 2] > 0) & (err <= max_error_px)
-        good &= np.isfinite(err)
-        if np.array_equal(good & obs_ok, obs_ok):
-            break
-        obs_ok &= good
-    count = np.bincount(obs_track[obs_ok], minlength=n_tracks)
-    X[count < 2] = np.nan
-    obs_ok &= count[obs_track] >= 2
-    return X, obs_ok
-
-
 def centre_spread(rec: Any) -> float:
     """σ2/σ1 of the registered images' centred camera centres: 0 when they lie on one line."""
     C = np.array([rec.image(i).projection_center() for i in rec.reg_image_ids()], np.float64)
@@ -515,11 +398,72 @@ def centre_spread(rec: Any) -> float:
     return float(s[1] / s[0]) if s[0] > 0 else 0.0
 
 
-def reconstruct_component(
-    data: DatabaseData, tracks: Tracks, graph: ViewGraph, F: dict[int, np.ndarray],
-    options: MapperOptions, timer: StageTimer, database_copy: Path | None,
-) -> ModelResult | None:
-    """Projective reconstruction, self-calibration and metric refinement of one component."""
+@dataclass
+class ComponentProblem:
+    """One view-graph component, set up for the projective core (view index v = position in
+    ``image_ids``)."""
+
+    image_ids: np.ndarray  #: (n,) database image ids, sorted
+    F_hat: dict  #: (i, j) -> (3, 3) measured F_ij, the paper's convention x_iᵀ F_ij x_j = 0
+    weights: dict  #: (i, j) -> inlier count
+    tracks: Tracks  #: the component's tracks
+    obs_view: np.ndarray  #: (n_obs,) view index of each track observation
+    sizes: np.ndarray  #: (n, 2) image width, height
+    cameras: list  #: (n,) database Camera of each view
+    core: np.ndarray  #: (n_tracks,) bool: the tracks the projective core uses
+
+    @property
+    def core_obs(self) -> np.ndarray:
+        """(n_obs,) bool: observations of core tracks."""
+        return self.core[self.tracks.obs_track]
+
+    @property
+    def core_index(self) -> np.ndarray:
+        """(n_tracks,) index of each core track among the core tracks."""
+        return np.cumsum(self.core) - 1
+
+
+@dataclass
+class UpgradeCandidate:
+    method: str
+    explained: int  #: core observations within the filter threshold after a metric BA
+
+
+@dataclass
+class UpgradeChoice:
+    """Which metric upgrade the metric refinement starts from, and the evidence."""
+
+    K: np.ndarray  #: (r, 3, 3) of the registered views
+    R: np.ndarray  #: (r, 3, 3)
+    t: np.ndarray  #: (r, 3)
+    candidates: list[UpgradeCandidate] = field(default_factory=list)
+    chosen: int = 0
+    core_observations: int = 0
+    core_ba: dict | None = None  #: the metric BA on the core tracks of the chosen upgrade
+
+    @property
+    def explains_core(self) -> bool:
+        """More than half the core observations within the filter threshold: a wrong upgrade
+        explains a few per cent (entry-P10: ≤ 9 % against 61–89 %)."""
+        if not self.candidates:
+            return True
+        return self.candidates[self.chosen].explained >= 0.5 * self.core_observations
+
+
+@dataclass
+class MetricRefinementResult:
+    """The metric refinement of one component (pycolmap BA, track completion, registration)."""
+
+    reconstruction: Any  #: pycolmap.Reconstruction
+    rounds: list[dict]  #: per BA round: costs, iterations, filtered/completed/merged counts
+    final: dict  #: images, points, observations, mean reprojection error, focal per camera
+    deregistered_image_ids: list[int] = field(default_factory=list)
+    relocalized_image_ids: list[int] = field(default_factory=list)
+    registered_by_pose_ids: list[int] = field(default_factory=list)
+
+
+def component_problem(data: DatabaseData, tracks: Tracks, graph: ViewGraph,
+                      F: dict[int, np.ndarray], options: MapperOptions) -> ComponentProblem:
     image_ids = graph.image_ids
     index = {int(i): k for k, i in enumerate(image_ids)}
     # The paper's convention: x_iᵀ F_ij x_j = 0; COLMAP's F of (id1, id2) is F_{id2 id1}.
@@ -532,170 +476,290 @@ def reconstruct_component(
     obs_view = np.searchsorted(image_ids, sub.obs_image_id)
     cams = [data.cameras[data.images[int(i)].camera_id] for i in image_ids]
     sizes = np.array([[c.width, c.height] for c in cams], dtype=np.float64)
-
     # The projective core on a subset of the tracks (its BA is the costly part).
     core = select_core_tracks(obs_view, sub.obs_track, sub.n_tracks,
                               options.core_tracks_per_image)
-    core_obs = core[sub.obs_track]
-    core_index = np.cumsum(core) - 1
-    # A projective reconstruction that no metric upgrade explains (self-calibration found no
-    # consistent one, and none of its candidates fits half the core observations after a
-    # metric BA) is built again once from every valid triplet of the view graph (a
-    # non-minimal cover: more redundancy in ADMM, a different start for the projective BA).
+    return ComponentProblem(image_ids, F_hat, weights, sub, obs_view, sizes, cams, core)
+
+
+def projective_attempts(options: MapperOptions) -> list[ProjectiveOptions]:
+    """The minimal triplet cover, then (``projective_retry``) every valid triplet: a
+    projective reconstruction that no metric upgrade explains is built once more from a
+    non-minimal cover (more redundancy in ADMM, another start for the projective BA)."""
     attempts = [options.projective]
     if options.projective_retry and options.core_tracks_per_image > 0:
         attempts.append(dataclasses.replace(options.projective, cover=dataclasses.replace(
             options.projective.cover, minimal=False)))
+    return attempts
+
+
+def projective_stage(problem: ComponentProblem, options: ProjectiveOptions):
+    """GPSfM on the core tracks: cover, ADMM, cameras, triangulation, projective BA."""
+    co, sub = problem.core_obs, problem.tracks
+    proj = projective_reconstruction(
+        problem.F_hat, problem.weights, problem.obs_view[co],
+        problem.core_index[sub.obs_track[co]], sub.obs_xy[co],
+        n_views=len(problem.image_ids), image_sizes=problem.sizes, options=options)
+    logger.info("projective reconstruction: %d/%d images, %d of %d tracks, median "
+                "reprojection error %.3f px", int(proj.registered.sum()), len(problem.image_ids),
+                int(problem.core.sum()), sub.n_tracks, float(np.nanmedian(proj.obs_residual_px)))
+    return proj
+
+
+def self_calibration_stage(problem: ComponentProblem, proj, data: DatabaseData,
+                           options: MapperOptions):
+    """The metric upgrade of the registered views (estimators.self_calibration)."""
+    reg = np.flatnonzero(proj.registered)
+    cam_ids = np.array([data.images[int(problem.image_ids[v])].camera_id for v in reg])
+    uniq_cams, cam_index = np.unique(cam_ids, return_inverse=True)
+    pps = np.stack([_principal_point(problem.cameras[v]) for v in reg])
+    focal_prior = np.array([
+        mean_focal_length(data.cameras[c]) if data.cameras[c].has_prior_focal_length and
+        data.cameras[c].model_known else np.nan for c in uniq_cams
+    ])
+    reg_pos = _registered_position(proj)
+    co = problem.core_obs
+    core_reg = proj.registered[problem.obs_view[co]]
+    sc = self_calibrate(
+        proj.P[reg], proj.X, principal_points=pps, image_sizes=problem.sizes[reg],
+        camera_index=cam_index, focal_prior=focal_prior, options=options.self_calibration,
+        obs_image_index=reg_pos[problem.obs_view[co]][core_reg],
+        obs_point_index=problem.core_index[problem.tracks.obs_track[co]][core_reg],
+    )
+    if not sc.reliable:
+        logger.warning("self-calibration is unreliable for this component; the metric "
+                       "bundle adjustment may not recover")
+    return sc
+
+
+def _registered_position(proj) -> np.ndarray:
+    """(n,) position of each view among the registered views (-1: not registered)."""
+    reg = np.flatnonzero(proj.registered)
+    reg_pos = np.full(len(proj.registered), -1)
+    reg_pos[reg] = np.arange(reg.size)
+    return reg_pos
+
+
+def _registered_observations(problem: ComponentProblem, proj):
+    """Observations of the registered views: (mask (n_obs,), view among registered, track,
+    xy)."""
+    keep = proj.registered[problem.obs_view]
+    reg_pos = _registered_position(proj)
+    sub = problem.tracks
+    return keep, reg_pos[problem.obs_view[keep]], sub.obs_track[keep], sub.obs_xy[keep]
+
+
+def _build_metric(problem: ComponentProblem, proj, data: DatabaseData, K, R, t,
+                  max_err: float, in_core: np.ndarray | None = None):
+    """Tracks triangulated from metric cameras K [R | t] into a pycolmap reconstruction."""
+    keep, ov, ot, oxy = _registered_observations(problem, proj)
+    reg = np.flatnonzero(proj.registered)
+    sub = problem.tracks
+    X, ok = triangulate_metric(K, R, t, problem.sizes[reg], ov, ot, oxy, sub.n_tracks, max_err,
+                               obs_mask=in_core)
+    sel = np.flatnonzero(keep)[ok if in_core is None else ok & in_core]
+    return build_reconstruction(
+        data.cameras, data.images, data.keypoints, problem.image_ids[reg], K, R, t, X,
+        sub.obs_image_id[sel], sub.obs_point2D_idx[sel], sub.obs_track[sel])
+
+
+def choose_upgrade(problem: ComponentProblem, proj, sc, data: DatabaseData,
+                   options: MapperOptions) -> UpgradeChoice:
+    """Self-calibration's upgrade, or — when it is unreliable — the candidate whose metric BA on
+    the core tracks explains the most core observations (the images decide)."""
+    if options.core_tracks_per_image <= 0:
+        return UpgradeChoice(sc.K, sc.R, sc.t)
+    reg = np.flatnonzero(proj.registered)
+    _, ov, ot, oxy = _registered_observations(problem, proj)
+    in_core = problem.core[ot]
+    threshold = options.metric_ba.filter_max_reproj_error
+    upgrades = [sc] + sc.alternatives[:options.max_upgrade_candidates]
+    choice = UpgradeChoice(sc.K, sc.R, sc.t, core_observations=int(in_core.sum()))
+    best_rec = None
+    for k, cand in enumerate(upgrades):
+        rec = _build_metric(problem, proj, data, cand.K, cand.R, cand.t, threshold * 4,
+                            in_core=in_core)
+        pre = bundle_adjust(rec, options.metric_ba, refine_extra_params=False)
+        K, R, t = metric_cameras(rec, problem.image_ids[reg])
+        _, ok = triangulate_metric(K, R, t, problem.sizes[reg], ov, ot, oxy,
+                                   problem.tracks.n_tracks, threshold, obs_mask=in_core)
+        choice.candidates.append(UpgradeCandidate(cand.method, int(ok.sum())))
+        if len(upgrades) > 1:
+            logger.info("upgrade candidate %d (%s): %d of %d core observations within %.0f px "
+                        "after a metric BA", k, cand.method, int(ok.sum()),
+                        choice.core_observations, threshold)
+        if best_rec is None or ok.sum() > choice.candidates[choice.chosen].explained:
+            choice.chosen, choice.K, choice.R, choice.t, choice.core_ba = k, K, R, t, pre
+            best_rec = rec
+        if choice.explains_core:
+            break
+    if len(upgrades) > 1:  # a doubtful start: converge on the core tracks first
+        choice.core_ba = bundle_adjust(best_rec, dataclasses.replace(
+            options.metric_ba, function_tolerance=1e-6, max_num_iterations=200),
+            refine_extra_params=False)
+        choice.K, choice.R, choice.t = metric_cameras(best_rec, problem.image_ids[reg])
+    return choice
+
+
+def metric_refinement_options(options: MapperOptions) -> MetricBAOptions:
+    """The full metric BA's options: with the cameras settled on the core tracks, complete the
+    tracks first, then one BA (distortion included) and a filter."""
+    metric_options = options.metric_ba
+    if options.core_tracks_per_image > 0 and options.metric_single_round:
+        metric_options = dataclasses.replace(metric_options, extra_params_from_round=0,
+                                             triangulate_first=True, num_rounds=1)
+    elif options.core_tracks_per_image > 0:  # distortion from the first round
+        metric_options = dataclasses.replace(metric_options, extra_params_from_round=0)
+    return metric_options
+
+
+def metric_refinement_stage(problem: ComponentProblem, proj, choice: UpgradeChoice,
+                            data: DatabaseData, options: MapperOptions,
+                            database_copy: Path | None) -> MetricRefinementResult:
+    """Every track triangulated from the chosen cameras, pycolmap's BA with track completion;
+    weak images re-localised, missing ones placed by absolute pose, then one more round.
+    Raises ValueError when nothing is left to refine."""
+    if choice.core_ba is not None:
+        logger.info("metric BA on the core tracks: %d iterations, %.2f s",
+                    choice.core_ba["iterations"], choice.core_ba["seconds"])
+    metric_options = metric_refinement_options(options)
+    db = str(database_copy) if database_copy else None
+    rec = _build_metric(problem, proj, data, choice.K, choice.R, choice.t,
+                        options.metric_ba.filter_max_reproj_error * 4)
+    info = metric_refinement(rec, metric_options, database_path=db)
+    result = MetricRefinementResult(rec, info["rounds"], info["final"],
+                                    list(info["deregistered_image_ids"]))
+    # An image that kept few of its observations has a pose the metric BA could not pull back
+    # (a projectively distorted camera, e.g. a near-planar view of a facade): re-localise it
+    # on the other images' points.  Images no triplet reached, or that the metric BA removed,
+    # are placed by absolute pose on the model's points, as an incremental mapper registers
+    # its next image.
+    reg_ids = problem.image_ids[np.flatnonzero(proj.registered)]
+    moved = relocalize_weak_images(rec, data, problem.tracks, reg_ids,
+                                   options.relocalize_min_fraction)
+    added = register_missing_images(rec, problem.image_ids, db, metric_options,
+                                    options.register_min_inliers) \
+        if options.register_images else []
+    if moved or added:  # complete their tracks, then one more BA + filter round
+        again = metric_refinement(rec, dataclasses.replace(
+            metric_options, num_rounds=1, triangulate_first=True, extra_params_from_round=0),
+            database_path=db)
+        result.rounds += again["rounds"]
+        result.final = again["final"]
+        result.deregistered_image_ids = [i for i in result.deregistered_image_ids
+                                         if i not in added] + again["deregistered_image_ids"]
+        result.relocalized_image_ids = moved
+        result.registered_by_pose_ids = added
+    return result
+
+
+def reconstruct_component(
+    data: DatabaseData, tracks: Tracks, graph: ViewGraph, F: dict[int, np.ndarray],
+    options: MapperOptions, timer: StageTimer, database_copy: Path | None,
+) -> ModelResult | None:
+    """One view-graph component, stage by stage:
+
+    projective reconstruction -> self-calibration -> upgrade choice
+    (-> once more from every triplet when no upgrade explains the images)
+    -> metric refinement -> verification.
+    """
+    problem = component_problem(data, tracks, graph, F, options)
+    image_ids = problem.image_ids
+    attempts = projective_attempts(options)
     for attempt, projective_options in enumerate(attempts):
         with timer("projective reconstruction"):
-            proj = projective_reconstruction(
-                F_hat, weights, obs_view[core_obs], core_index[sub.obs_track[core_obs]],
-                sub.obs_xy[core_obs], n_views=len(image_ids), image_sizes=sizes,
-                options=projective_options,
-            )
-        logger.info("projective reconstruction: %d/%d images, %d of %d tracks, median "
-                    "reprojection error %.3f px", int(proj.registered.sum()), len(image_ids),
-                    int(core.sum()), sub.n_tracks, float(np.nanmedian(proj.obs_residual_px)))
-        unplaced = {int(image_ids[v]): why for v, why in proj.unplaced.items()}
-        reg = np.flatnonzero(proj.registered)
-        if reg.size < options.min_model_size:
-            for v in range(len(image_ids)):
-                unplaced.setdefault(int(image_ids[v]), "its component could not be reconstructed")
+            proj = projective_stage(problem, projective_options)
+        if proj.registered.sum() < options.min_model_size:
             logger.warning("component of %d images: only %d placed; no model", len(image_ids),
-                           reg.size)
+                           int(proj.registered.sum()))
             return None
-
-        # Self-calibration on the registered views.
-        cam_ids = np.array([data.images[int(image_ids[v])].camera_id for v in reg])
-        uniq_cams, cam_index = np.unique(cam_ids, return_inverse=True)
-        pps = np.stack([_principal_point(cams[v]) for v in reg])
-        focal_prior = np.array([
-            _focal(data.cameras[c]) if data.cameras[c].has_prior_focal_length and
-            data.cameras[c].model_known else np.nan for c in uniq_cams
-        ])
-        reg_pos = np.full(len(image_ids), -1)
-        reg_pos[reg] = np.arange(reg.size)
-        core_reg = proj.registered[obs_view[core_obs]]
         with timer("self-calibration"):
-            sc = self_calibrate(
-                proj.P[reg], proj.X, principal_points=pps, image_sizes=sizes[reg],
-                camera_index=cam_index, focal_prior=focal_prior, options=options.self_calibration,
-                obs_image_index=reg_pos[obs_view[core_obs]][core_reg],
-                obs_point_index=core_index[sub.obs_track[core_obs]][core_reg],
-            )
-        if not sc.info.get("ok", True):
-            logger.warning("self-calibration is unreliable for this component; the metric "
-                           "bundle adjustment may not recover")
-
-        # Metric refinement with pycolmap: first the cameras on the core tracks (a tenth of
-        # the points, the same cameras), then every track triangulated from them, then the
-        # full BA.
-        with timer("metric bundle adjustment"):
-            keep = proj.registered[obs_view]
-            ov, ot, oxy = reg_pos[obs_view[keep]], sub.obs_track[keep], sub.obs_xy[keep]
-            max_err = options.metric_ba.filter_max_reproj_error * 4
-            K, R, t = sc.K, sc.R, sc.t
-            if options.core_tracks_per_image > 0:
-                in_core = core[ot]
-
-                def core_ba(K, R, t):
-                    """Metric BA on the core tracks: refined cameras, inlier count."""
-                    X, ok = triangulate_metric(K, R, t, sizes[reg], ov, ot, oxy, sub.n_tracks,
-                                               max_err, obs_mask=in_core)
-                    sel = np.flatnonzero(keep)[ok & in_core]
-                    rec = build_reconstruction(
-                        data.cameras, data.images, data.keypoints, image_ids[reg], K, R, t, X,
-                        sub.obs_image_id[sel], sub.obs_point2D_idx[sel], sub.obs_track[sel])
-                    pre = bundle_adjust(rec, options.metric_ba, refine_extra_params=False)
-                    K, R, t = _metric_cameras(rec, image_ids[reg])
-                    _, ok = triangulate_metric(K, R, t, sizes[reg], ov, ot, oxy, sub.n_tracks,
-                                               options.metric_ba.filter_max_reproj_error,
-                                               obs_mask=in_core)
-                    return K, R, t, int(ok.sum()), pre, rec
-
-                # An unreliable upgrade: let the images decide between the candidate upgrades
-                # (the one whose metric BA explains the most core observations).
-                upgrades = [sc] + list(sc.info.get("alternatives", []))[
-                    :options.max_upgrade_candidates]
-                best = None
-                for k, cand in enumerate(upgrades):
-                    K_c, R_c, t_c, n_in, pre, rec_c = core_ba(cand.K, cand.R, cand.t)
-                    if len(upgrades) > 1:
-                        logger.info("upgrade candidate %d (%s): %d of %d core observations "
-                                    "within %.0f px after a metric BA", k,
-                                    cand.info.get("method"), n_in, int(in_core.sum()),
-                                    options.metric_ba.filter_max_reproj_error)
-                    if best is None or n_in > best[3]:
-                        best = (K_c, R_c, t_c, n_in, pre, rec_c)
-                        # More than half the core observations within the filter threshold: a
-                    # wrong upgrade explains a few per cent (entry-P10: ≤ 9 % against 61-89 %).
-                    if n_in >= 0.5 * in_core.sum():
-                        break
-                K, R, t, _, pre, rec_c = best
-                if len(upgrades) > 1:  # a doubtful start: converge on the core tracks first
-                    pre = bundle_adjust(rec_c, dataclasses.replace(
-                        options.metric_ba, function_tolerance=1e-6, max_num_iterations=200),
-                        refine_extra_params=False)
-                    K, R, t = _metric_cameras(rec_c, image_ids[reg])
-                if best[3] >= 0.5 * in_core.sum() or attempt == len(attempts) - 1:
-                    break
-                logger.warning("no metric upgrade explains half of the core observations (best "
-                               "%d of %d); building the projective reconstruction again from "
-                               "every valid triplet", best[3], int(in_core.sum()))
-            else:
-                break
-    with timer("metric bundle adjustment"):
-        if options.core_tracks_per_image > 0:
-            logger.info("metric BA on the core tracks: %d iterations, %.2f s", pre["iterations"],
-                        pre["seconds"])
-        metric_options = options.metric_ba
-        if options.core_tracks_per_image > 0 and options.metric_single_round:
-            # poses and focal settled on the core tracks: complete the tracks first, then one
-            # BA (distortion included) and a filter
-            metric_options = dataclasses.replace(metric_options, extra_params_from_round=0,
-                                                 triangulate_first=True, num_rounds=1)
-        elif options.core_tracks_per_image > 0:  # distortion from the first round
-            metric_options = dataclasses.replace(metric_options, extra_params_from_round=0)
-        X, ok = triangulate_metric(K, R, t, sizes[reg], ov, ot, oxy, sub.n_tracks, max_err)
-        sel = np.flatnonzero(keep)[ok]
-        rec = build_reconstruction(
-            data.cameras, data.images, data.keypoints, image_ids[reg], K, R, t, X,
-            sub.obs_image_id[sel], sub.obs_point2D_idx[sel], sub.obs_track[sel],
-        )
+            sc = self_calibration_stage(problem, proj, data, options)
+        with timer("upgrade choice"):
+            choice = choose_upgrade(problem, proj, sc, data, options)
+        if choice.explains_core or attempt == len(attempts) - 1:
+            break
+        logger.warning("no metric upgrade explains half of the core observations (best %d of "
+                       "%d); building the projective reconstruction again from every valid "
+                       "triplet", choice.candidates[choice.chosen].explained,
+                       choice.core_observations)
+    with timer("metric refinement"):
         try:
-            info = metric_refinement(rec, metric_options,
-                                     database_path=str(database_copy) if database_copy else None)
-            # An image that kept few of its observations has a pose the metric BA could not
-            # pull back (a projectively distorted camera, e.g. a near-planar view of a
-            # facade): re-localise it on the other images' points, then refine again.
-            # Images no triplet reached, or that the metric BA removed, are placed by absolute
-            # pose on the model's points, as an incremental mapper registers its next image.
-            moved = relocalize_weak_images(rec, data, sub, image_ids[reg],
-                                           options.relocalize_min_fraction)
-            added = register_missing_images(
-                rec, image_ids, str(database_copy) if database_copy else None, metric_options,
-                options.register_min_inliers) if options.register_images else []
-            if moved or added:  # complete their tracks, then one more BA + filter round
-                again = metric_refinement(
-                    rec, dataclasses.replace(metric_options, num_rounds=1,
-                                             triangulate_first=True, extra_params_from_round=0),
-                    database_path=str(database_copy) if database_copy else None)
-                info["rounds"] += again["rounds"]
-                info["final"] = again["final"]
-                info["deregistered_image_ids"] = [
-                    i for i in info["deregistered_image_ids"] if i not in added
-                ] + again["deregistered_image_ids"]
-                info["relocalized_image_ids"] = moved
-                info["registered_by_pose_ids"] = added
-                for i in added:
-                    unplaced.pop(int(i), None)
+            metric = metric_refinement_stage(problem, proj, choice, data, options,
+                                             database_copy)
         except ValueError as e:  # nothing left to refine
             logger.warning("component of %d images: metric refinement failed (%s); no model",
                            len(image_ids), e)
             return None
+    rec = metric.reconstruction
+    check = None
+    if options.verify:
+        with timer("verification"):
+            check = verify_and_repair(rec, graph.pairs, data, image_ids, database_copy,
+                                      metric_refinement_options(options), options)
+    unplaced = {int(image_ids[v]): why for v, why in proj.unplaced.items()}
+    for i in metric.registered_by_pose_ids + (check.replaced_image_ids if check else []):
+        unplaced.pop(int(i), None)
+    for i in metric.deregistered_image_ids:
+        unplaced[int(i)] = ("removed by the metric bundle adjustment (its camera did not fit "
+                            "the other images)")
+    for i in (check.removed_image_ids if check else []):
+        unplaced[int(i)] = ("its verified pairs contradict its placement, and absolute pose "
+                            "could not place it consistently")
     if rec.num_reg_images() < options.min_model_size:
         return None
-    return ModelResult(rec, image_ids, unplaced, proj, sc, info)
+    return ModelResult(rec, image_ids, unplaced, proj, sc, metric, check, choice)
+
+
+def verify_and_repair(rec, pairs: list, data: DatabaseData, image_ids: np.ndarray,
+                      database_copy: Path | None, metric_options: MetricBAOptions,
+                      options: MapperOptions) -> VerificationStage:
+    """The model against its component's verified ``pairs`` (processors.verification).
+
+    Images that no verified triplet supports, or whose pairs mostly disagree, in a model
+    that is supported as a whole, are taken out and placed again by absolute pose on the
+    others' points (then one BA round); those that no verified triplet supports then are
+    removed.  A model that is not supported as a whole is left as it is: the caller does not
+    write it as a success.
+    """
+    t0 = time.perf_counter()
+    names = {i: im.name for i, im in data.images.items()}
+    first = verify_model(rec, pairs, data.keypoints, options.verification)
+    logger.info("verification: %s", first.describe(names))
+    stage = VerificationStage(first, first)
+    if not first.suspect_image_ids or not first.model_supported:
+        if not first.passed:
+            logger.warning("the model disagrees with its verified pairs: %s",
+                           first.describe(names))
+        stage.seconds = time.perf_counter() - t0
+        return stage
+    # Suspects (no verified triplet, or most of their matches disagree) are placed again from
+    # the other images' points alone; afterwards only verified-triplet support decides.
+    failed = list(first.suspect_image_ids)
+    deregister_images(rec, failed)
+    db = str(database_copy) if database_copy else None
+    placed = register_missing_images(rec, image_ids, db, metric_options,
+                                     options.register_min_inliers, candidates=failed)
+    if placed:
+        metric_refinement(rec, dataclasses.replace(
+            metric_options, num_rounds=1, triangulate_first=True, extra_params_from_round=0),
+            database_path=db)
+    final = verify_model(rec, pairs, data.keypoints, options.verification)
+    still = [i for i in final.failed_image_ids]
+    if still:
+        deregister_images(rec, still)
+        final = verify_model(rec, pairs, data.keypoints, options.verification)
+    posed = {int(i) for i in rec.reg_image_ids()}
+    stage.final = final
+    stage.replaced_image_ids = [i for i in placed if i in posed]
+    stage.removed_image_ids = [i for i in failed if i not in posed] + \
+        [i for i in still if i not in failed]
+    logger.info("verification: %d suspect image(s): %d placed again by absolute pose, %d "
+                "removed; %s", len(failed),
+                len(stage.replaced_image_ids), len(stage.removed_image_ids),
+                final.describe(names))
+    stage.seconds = time.perf_counter() - t0
+    return stage
 
 
 def run_mapper(
@@ -707,13 +771,69 @@ def run_mapper(
 
 
 def _run_mapper(database_path: str | os.PathLike, options: MapperOptions) -> MapperResult:
+    """The stages in order; each is one call, timed and logged once."""
     options.validate()
-    np.random.seed(options.seed)
+    _seed_everything(options)
     timer = StageTimer()
     t_start = time.perf_counter()
+    with timer("read database"):                                    # 1. read (read-only)
+        data = read_stage(database_path, options)
+    with timer("EFNS fundamental matrices"):                        # 2. EFNS per pair
+        F, efns_summary = refine_fundamental_matrices(data, options)
+        pairs = pairs_for_tracks(data, efns_summary, options)
+    if not pairs:
+        raise UserError(f"None of the {len(data.pairs)} usable pairs keeps "
+                        f"{options.read.min_num_inliers} matches that fit its fundamental matrix.")
+    with timer("tracks and view graph"):                            # 3. tracks, view graph
+        tracks = build_tracks(data.keypoints, pairs, options.tracks)
+        graph = ViewGraph.from_pairs(pairs)
+    logger.info("%d tracks (mean length %.2f)", tracks.n_tracks,
+                float(tracks.lengths.mean()) if tracks.n_tracks else 0.0)
+    components, unplaced = select_components(graph, data, options)
 
-    with timer("read database"):
-        data = read_database(database_path, options.read)
+    models: list[ModelResult] = []
+    with tempfile.TemporaryDirectory(prefix="gpsfm_", ignore_cleanup_errors=True) as tmpdir:
+        # pycolmap's track completion reads a database: give it a private copy, never the user's.
+        # The copy holds only what the reader accepted (COLMAP's C++ reader must not meet
+        # damaged blobs).
+        database_copy = write_sanitized_copy(data, Path(tmpdir) / "database.db")
+        for k, comp in enumerate(progress(components, "components", unit="component")):
+            label = f"component {k + 1}/{len(components)}"
+            logger.info("%s: %d images", label, comp.size)
+            try:                                                    # 4.-7. per component
+                m = reconstruct_component(data, tracks, graph.subgraph(comp), F, options, timer,
+                                          database_copy)
+            except Exception as e:  # one component's failure must not cost the others
+                logger.warning("%s (%d images) failed: %s: %s; no model for it", label,
+                               comp.size, type(e).__name__, e,
+                               exc_info=logger.isEnabledFor(logging.DEBUG))
+                unplaced.update({int(i): f"its component failed ({type(e).__name__}: {e})"
+                                 for i in comp})
+                continue
+            why = "its component could not be reconstructed" if m is None else \
+                metric_ambiguity(m, data, options, label)
+            if why:
+                unplaced.update({int(i): why for i in comp})
+                continue
+            unplaced.update(m.unplaced)
+            models.append(m)
+    models.sort(key=lambda m: -m.reconstruction.num_reg_images())
+    timer.times["total"] = time.perf_counter() - t_start
+    return MapperResult(models, unplaced, timer.times, data, efns_summary)
+
+
+def _seed_everything(options: MapperOptions) -> None:
+    """``options.seed`` reaches every random choice: pycolmap's RANSAC and triangulation."""
+    import pycolmap
+
+    pycolmap.set_random_seed(int(options.seed))
+    options.metric_ba.random_seed = int(options.seed)
+
+
+def read_stage(database_path: str | os.PathLike, options: MapperOptions) -> DatabaseData:
+    """The database, read-only, with the pairs whose matches disagree with their own F
+    filtered out; a user's mistake (nothing extracted, nothing matched) is one sentence."""
+    data = filter_pairs(read_database(database_path, options.read), options.pair_filter)
     if not data.images:
         raise UserError(f"Database {data.path} has no images; run colmap feature_extractor first.")
     if not data.keypoints:
@@ -725,88 +845,51 @@ def _run_mapper(database_path: str | os.PathLike, options: MapperOptions) -> Map
         reasons = ", ".join(f"{k}: {v}" for k, v in data.excluded.items())
         raise UserError(f"None of the {data.num_verified_pairs} verified pairs can be used "
                         f"({reasons}).")
+    return data
 
-    with timer("EFNS fundamental matrices"):
-        F, efns_summary = refine_fundamental_matrices(data, options)
-        pairs = pairs_for_tracks(data, efns_summary, options)
-    if not pairs:
-        raise UserError(f"None of the {len(data.pairs)} usable pairs keeps "
-                        f"{options.read.min_num_inliers} matches that fit its fundamental matrix.")
 
-    with timer("tracks and view graph"):
-        tracks = build_tracks(data.keypoints, pairs, options.tracks)
-        graph = ViewGraph.from_pairs(pairs)
-        components = graph.components()
-    logger.info("%d images, %d usable pairs, %d tracks, %d view-graph component(s): %s",
-                len(data.images), len(pairs), tracks.n_tracks, len(components),
-                " ".join(str(c.size) for c in components))
+def select_components(graph: ViewGraph, data: DatabaseData, options: MapperOptions
+                      ) -> tuple[list[np.ndarray], dict[int, str]]:
+    """The view-graph components to reconstruct (``min_model_size`` images or more), and why
+    every other image is not placed."""
+    components = graph.components()
+    logger.info("%d images, %d usable pairs, %d view-graph component(s): %s", len(data.images),
+                len(graph.pairs), len(components), " ".join(str(c.size) for c in components))
     in_graph = set(graph.image_ids.tolist())
     unplaced: dict[int, str] = {
         i: ("it has no usable keypoints" if i not in data.keypoints else
             "in no usable verified pair") for i in data.images if i not in in_graph
     }
-    big = [c for c in components if c.size >= options.min_model_size]
     for c in components:
         if c.size < options.min_model_size:
-            for i in c:
-                unplaced[int(i)] = (f"its view-graph component has only {c.size} image(s) "
-                                    f"(< {options.min_model_size})")
+            unplaced.update({int(i): f"its view-graph component has only {c.size} image(s) "
+                             f"(< {options.min_model_size})" for i in c})
+    big = [c for c in components if c.size >= options.min_model_size]
     if not big:
         raise UserError(f"No view-graph component has {options.min_model_size} or more images; "
                         "this method needs image triplets (match more images).")
+    return big, unplaced
 
-    models: list[ModelResult] = []
-    tmpdir = tempfile.mkdtemp(prefix="gpsfm_")
-    try:
-        # pycolmap's track completion reads a database: give it a private copy, never the user's.
-        # The copy holds only what the reader accepted (COLMAP's C++ reader must not meet
-        # damaged blobs).
-        database_copy = write_sanitized_copy(data, Path(tmpdir) / "database.db")
-        for k, comp in enumerate(progress(big, "components", unit="component")):
-            logger.info("component %d/%d: %d images", k + 1, len(big), comp.size)
-            try:
-                m = reconstruct_component(data, tracks, graph.subgraph(comp), F, options, timer,
-                                          database_copy)
-            except Exception as e:  # one component's failure must not cost the others
-                logger.warning("component %d/%d (%d images) failed: %s: %s; no model for it",
-                               k + 1, len(big), comp.size, type(e).__name__, e,
-                               exc_info=logger.isEnabledFor(logging.DEBUG))
-                for i in comp:
-                    unplaced[int(i)] = f"its component failed ({type(e).__name__}: {e})"
-                continue
-            if m is not None:
-                spread = centre_spread(m.reconstruction)
-                prior = any(data.cameras[data.images[int(i)].camera_id].has_prior_focal_length
-                            for i in m.image_ids)
-                if spread < options.min_centre_spread and not prior:
-                    logger.warning(
-                        "component %d/%d: the camera centres of its %d placed images lie on one "
-                        "line (spread %.2g < %g: a forward-moving sequence); without a focal-"
-                        "length prior its metric upgrade is ambiguous, so no model is written "
-                        "for it", k + 1, len(big), m.reconstruction.num_reg_images(), spread,
-                        options.min_centre_spread)
-                    for i in comp:
-                        unplaced[int(i)] = ("camera centres collinear (forward-moving sequence): "
-                                            "the metric upgrade is ambiguous without a focal prior")
-                    continue
-                if spread < options.min_centre_spread:
-                    logger.warning("component %d/%d: camera centres nearly collinear (spread "
-                                   "%.2g); the model relies on the focal-length prior", k + 1,
-                                   len(big), spread)
-            if m is None:
-                for i in comp:
-                    unplaced.setdefault(int(i), "its component could not be reconstructed")
-                continue
-            for image_id in m.metric_info.get("deregistered_image_ids", []):
-                m.unplaced[int(image_id)] = "removed by the metric bundle adjustment " \
-                    "(its camera did not fit the other images)"
-            unplaced.update(m.unplaced)
-            models.append(m)
-    finally:
-        shutil.rmtree(tmpdir, ignore_errors=True)
-    models.sort(key=lambda m: -m.reconstruction.num_reg_images())
-    timer.times["total"] = time.perf_counter() - t_start
-    return MapperResult(models, unplaced, timer.times, data, efns_summary)
+
+def metric_ambiguity(m: ModelResult, data: DatabaseData, options: MapperOptions,
+                     label: str) -> str:
+    """Why the model must not be written (its camera centres lie on one line, as in a
+    forward-moving sequence, and no focal-length prior fixes the metric upgrade), or ""."""
+    spread = centre_spread(m.reconstruction)
+    prior = any(data.cameras[data.images[int(i)].camera_id].has_prior_focal_length
+                for i in m.image_ids)
+    if spread >= options.min_centre_spread:
+        return ""
+    if prior:
+        logger.warning("%s: camera centres nearly collinear (spread %.2g); the model relies on "
+                       "the focal-length prior", label, spread)
+        return ""
+    logger.warning("%s: the camera centres of its %d placed images lie on one line (spread "
+                   "%.2g < %g: a forward-moving sequence); without a focal-length prior its "
+                   "metric upgrade is ambiguous, so no model is written for it", label,
+                   m.reconstruction.num_reg_images(), spread, options.min_centre_spread)
+    return ("camera centres collinear (forward-moving sequence): the metric upgrade is "
+            "ambiguous without a focal prior")
 
 
 def reconstruct(
@@ -825,35 +908,63 @@ def reconstruct(
     options = options or MapperOptions()
     options.validate()
     check_database_path(database_path)  # a wrong path fails before the output folder is made
+    if report_path is not None:
+        from ..report import require_matplotlib
+
+        require_matplotlib()  # a missing matplotlib fails before anything runs or is written
     out = prepare_output_path(output_path, options.overwrite) if output_path else None
     if report_path is not None:
         from ..report import prepare_report_path
 
         report_path = prepare_report_path(Path(report_path))  # fail now, not after the run
     result = run_mapper(database_path, options)
-    recs = [m.reconstruction for m in result.models]
+    # A model that fails verification is never returned or written as a success.
+    failed = [m for m in result.models if not m.verified]
+    kept = result.models if options.write_unverified else \
+        [m for m in result.models if m.verified]
+    recs = [m.reconstruction for m in kept]
+    for rec in recs:  # as COLMAP's mappers do: centred, camera centres spanning `extent` 10
+        rec.normalize()  # (the projective cameras are in their own frame: left as they are)
     if image_path is not None and Path(image_path).is_dir():
         colour_points(recs, Path(image_path))
-    log_summary(result)
+    log_summary(result, options.write_unverified)
     if out is not None:
-        if not recs:
+        if not recs and not failed:
             why = sorted({w for w in result.unplaced.values()})
             raise UserError("No model could be reconstructed; nothing was written "
                             f"(images not placed: {'; '.join(why[:3]) or 'none'}).")
         projective = None
         if options.write_projective:
             projective = []
-            for m in result.models:
+            for m in kept:
                 names = {int(i): result.data.images[int(i)].name for i in m.image_ids}
                 projective.append({names[int(i)]: m.projective.P[v]
                                    for v, i in enumerate(m.image_ids)
                                    if m.projective.registered[v]})
-        write_models(recs, out, binary=options.binary, projective=projective)
+        if recs:
+            write_models(recs, out, binary=options.binary, projective=projective)
     if report_path is not None:
         from ..report import write_report
 
         write_report(result, Path(report_path))
+    if failed:
+        raise UnverifiedModelError(_unverified_message(result, failed, options, out))
     return dict(enumerate(recs))
+
+
+def _unverified_message(result: MapperResult, failed: list[ModelResult],
+                        options: MapperOptions, out: Path | None) -> str:
+    """One sentence per failed model: what disagrees, and whether it was written."""
+    names = {i: im.name for i, im in result.data.images.items()}
+    parts = []
+    for m in failed:
+        n = m.reconstruction.num_reg_images()
+        fate = ("written anyway (--write_unverified 1)" if options.write_unverified and out
+                else "returned anyway" if options.write_unverified
+                else "not written (--write_unverified 1 writes it)")
+        parts.append(f"a model of {n} images failed verification and was {fate}: "
+                     f"{m.verification.final.describe(names, max_items=3)}")
+    return "; ".join(parts) + "."
 
 
 def colour_points(recs: list, image_path: Path) -> None:
@@ -876,20 +987,33 @@ def colour_points(recs: list, image_path: Path) -> None:
                 logger.warning("could not colour the points from %s: %s", image_path, e)
 
 
-def log_summary(result: MapperResult) -> None:
+def log_summary(result: MapperResult, write_unverified: bool = False) -> None:
     """COLMAP-style summary: per model, per stage, and the images that were not placed."""
     n_images = len(result.data.images)
+    names = {i: im.name for i, im in result.data.images.items()}
     lines = ["Summary:"]
-    for k, m in enumerate(result.models):
+    k = 0
+    for m in result.models:
         rec = m.reconstruction
-        focals = sorted({round(float(np.mean([c.params[i] for i in c.focal_length_idxs()])), 1)
-                         for c in rec.cameras.values()})
+        focals = sorted({round(mean_focal_length(c), 1) for c in rec.cameras.values()})
+        if m.verified or write_unverified:
+            label = f"model {k}"
+            k += 1
+        else:
+            label = "model (not written)"
+        if m.verification is not None:
+            v = m.verification.final
+            status = (f"verified ({100 * v.model_agreement:.0f} % of the matches between its "
+                      "images agree with it)" if m.verified else
+                      f"FAILED verification: {v.describe(names, max_items=3)}")
+        else:
+            status = "not verified (--verify 0)"
         lines.append(
-            f"  model {k}: {rec.num_reg_images()}/{n_images} images, "
+            f"  {label}: {rec.num_reg_images()}/{n_images} images, "
             f"{rec.num_points3D()} points, {rec.compute_num_observations()} observations, "
             f"mean track length {rec.compute_mean_track_length():.2f}, "
             f"mean reprojection error {rec.compute_mean_reprojection_error():.3f} px, "
-            f"focal length(s) {', '.join(f'{f:g}' for f in focals)} px"
+            f"focal length(s) {', '.join(f'{f:g}' for f in focals)} px; {status}"
         )
     if not result.models:
         lines.append("  no model")

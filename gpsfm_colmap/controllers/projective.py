@@ -21,15 +21,15 @@ import time
 from dataclasses import dataclass, field
 import numpy as np
 
-from gpsfm_colmap.errors import UserError
-from gpsfm_colmap.estimators.admm import ADMMOptions, admm_rank6
-from gpsfm_colmap.estimators.cameras import cameras_from_nview, register_triplets
-from gpsfm_colmap.estimators.projective_ba import (ProjectiveBAInfo, ProjectiveBAOptions,
+from ..errors import UserError
+from ..estimators.admm import ADMMOptions, admm_rank6
+from ..estimators.cameras import cameras_from_nview, register_triplets
+from ..estimators.projective_ba import (ProjectiveBAInfo, ProjectiveBAOptions,
                                                    projective_bundle_adjustment)
-from gpsfm_colmap.estimators.triangulation import TriangulationOptions, triangulate_tracks
-from gpsfm_colmap.log import StageTimer, logger
-from gpsfm_colmap.processors.triplet_cover import TripletCoverOptions, build_triplet_cover
-from gpsfm_colmap.scene.nview import NViewMatrix
+from ..estimators.triangulation import TriangulationOptions, triangulate_tracks
+from ..log import StageTimer, logger
+from ..processors.triplet_cover import TripletCoverOptions, build_triplet_cover
+from ..scene.nview import NViewMatrix
 
 
 @dataclass

@@ -30,8 +30,8 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.sparse as sp
 
-from gpsfm_colmap.log import logger, progress
-from gpsfm_colmap.scene.nview import TRIPLET_SLOTS, sigma_ratio
+from ..log import logger, progress
+from ..scene.nview import TRIPLET_SLOTS, sigma_ratio
 
 
 @dataclass

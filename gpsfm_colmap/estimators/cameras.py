@@ -20,7 +20,7 @@ import heapq
 import numpy as np
 import scipy.sparse as sp
 
-from gpsfm_colmap.log import logger
+from ..log import logger
 
 
 def cameras_from_nview(F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

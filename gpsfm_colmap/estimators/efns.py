@@ -41,7 +41,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from gpsfm_colmap.log import logger, progress
+from ..log import logger, progress
+from .linalg import normalize_rows
 
 __all__ = [
     "EFNSOptions",
@@ -50,11 +51,8 @@ __all__ = [
     "efns_fundamental_batch",
     "gold_standard_cost",
     "gold_standard_residuals",
-    "gold_standard_refine",
-    "cameras_from_fundamental",
+    "sampson_distance",
     "optimal_correction",
-    "eight_point",
-    "taubin_fundamental",
 ]
 
 _E = np.diag([1.0, 1.0, 0.0])
@@ -127,7 +125,8 @@ class EFNSOptions:
 
     def __post_init__(self) -> None:
         if self.init not in ("taubin", "ls", "given"):
-            raise ValueError(f"EFNSOptions.init must be 'taubin', 'ls' or 'given', not {self.init!r}")
+            raise ValueError("EFNSOptions.init must be 'taubin', 'ls' or 'given', "
+                             f"not {self.init!r}")
         if self.step not in ("relaxed", "midpoint"):
             raise ValueError(f"EFNSOptions.step must be 'relaxed' or 'midpoint', not {self.step!r}")
         if not self.f0 > 0:
@@ -193,11 +192,6 @@ def _cofactor(u: np.ndarray) -> np.ndarray:
     B = F[:, _I1]  # rows i+2
     C = A[:, :, _I0] * B[:, :, _I1] - A[:, :, _I1] * B[:, :, _I0]
     return C.reshape(-1, 9)
-
-
-def _normalize_rows(u: np.ndarray) -> np.ndarray:
-    n = np.sqrt(np.einsum("...i,...i->...", u, u))[..., None]
-    return u / np.where(n > 0, n, 1.0)
 
 
 def _L_matrix(A1: np.ndarray, A2: np.ndarray) -> np.ndarray:
@@ -366,7 +360,7 @@ def _taubin_init(M: np.ndarray, NT: np.ndarray) -> np.ndarray:
     A = 0.5 * (A + A.transpose(0, 2, 1))
     _, Z = np.linalg.eigh(A)
     u = (Linv.transpose(0, 2, 1) @ Z[:, :, -1:])[:, :, 0]
-    return _normalize_rows(u)
+    return normalize_rows(u)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -419,7 +413,7 @@ def _efns_inner(
         np.divide(W, d, out=sk[:, 0])  # w / (u, V0 u)
         sk[:, 1:] = (-sk[:, 0] * r * r / d)[:, None]  # −w (u, ξ*)² / (u, V0 u)²
         X = (Zts * sk.reshape(k, 1, 5 * N)) @ Zs  # M − L  (k, 9, 9)
-        ud = _normalize_rows(_cofactor(ua))
+        ud = normalize_rows(_cofactor(ua))
         P = eye - ud[:, :, None] * ud[:, None, :]
         lam, V = np.linalg.eigh(P @ X @ P)  # eigh reads one triangle: no need to symmetrise
         order = np.argsort(np.abs(lam), axis=1)
@@ -430,7 +424,7 @@ def _efns_inner(
             np.einsum("ki,ki->k", ua, v1)[:, None] * v1
             + np.einsum("ki,ki->k", ua, v2)[:, None] * v2
         )
-        up = _normalize_rows(uh - np.einsum("ki,ki->k", uh, ud)[:, None] * ud)  # N[P_u† û]
+        up = normalize_rows(uh - np.einsum("ki,ki->k", uh, ud)[:, None] * ud)  # N[P_u† û]
         up = np.where(np.einsum("ki,ki->k", up, ua)[:, None] < 0, -up, up)
         iters[act] += 1
         diff = up - ua
@@ -442,7 +436,7 @@ def _efns_inner(
         mid = midpoint[act] | (dd > opts.relax_below)  # far from the fixed point: midpoint
         prev[act] = dd
         beta = np.where(mid, 0.0, _NORMAL_RELAX * np.einsum("ki,ki->k", ua, ud))
-        nxt = _normalize_rows(up + beta[:, None] * ud + mid[:, None] * ua)
+        nxt = normalize_rows(up + beta[:, None] * ud + mid[:, None] * ua)
         u[act] = np.where(done[:, None], up, nxt)
         conv[act[done]] = finite[done]
         if done.any():
@@ -463,7 +457,7 @@ def _efns_chunk(
     (the outer loop then starts next to its fixed point); zeros otherwise.
     """
     K = u0.shape[0]
-    u = _normalize_rows(u0)
+    u = normalize_rows(u0)
     if xt0 is None:
         xt1 = np.zeros_like(x1)
         xt2 = np.zeros_like(x2)
@@ -845,125 +839,3 @@ def efns_fundamental(
         opts = options
     F, infos = efns_fundamental_batch([x1], [x2], F_inits=[F_init], options=opts)
     return F[0], infos[0]
-
-
-def _linear_fundamental(x1: np.ndarray, x2: np.ndarray, f0: float, taubin: bool) -> np.ndarray:
-    """Least squares or Taubin on centred, f0-scaled points + SVD rank correction (pixels)."""
-    opts = EFNSOptions(f0=f0)
-    x1 = np.asarray(x1, float)
-    x2 = np.asarray(x2, float)
-    H1, H2 = _normalisers(x1, x2, opts)
-    y1 = ((x1 - H1[:2, 2]) / f0)[None]
-    y2 = ((x2 - H2[:2, 2]) / f0)[None]
-    M, NT = _moments(y1, y2, np.ones(y1.shape[:2]))
-    u = _taubin_init(M, NT) if taubin else _ls_init(M)
-    Fn = _rank2(u.reshape(1, 3, 3))[0]
-    F = np.linalg.inv(H2).T @ Fn @ np.linalg.inv(H1)
-    return F / np.linalg.norm(F)
-
-
-def eight_point(x1: np.ndarray, x2: np.ndarray, f0: float = 600.0) -> np.ndarray:
-    """Least squares (normalised 8-point, centred + f0 scaled) + SVD rank correction.
-
-    x1, x2 (N, 2) pixels -> F (3, 3), x2ᵀ F x1 = 0, rank 2, unit norm.
-    """
-    return _linear_fundamental(x1, x2, f0, taubin=False)
-
-
-def taubin_fundamental(x1: np.ndarray, x2: np.ndarray, f0: float = 600.0) -> np.ndarray:
-    """Taubin's method + SVD rank correction (pixels, as :func:`eight_point`)."""
-    return _linear_fundamental(x1, x2, f0, taubin=True)
-
-
-# ---------------------------------------------------------------------------------------------
-# independent reference: Gold-Standard bundle adjustment with scipy (slow; tests and scripts)
-
-
-def _triangulate_dlt(P1: np.ndarray, P2: np.ndarray, x1: np.ndarray, x2: np.ndarray) -> np.ndarray:
-    """Linear (DLT) triangulation, unit homogeneous points: (N, 2)² -> (N, 4)."""
-    A = np.stack(
-        [
-            x1[:, 0:1] * P1[2] - P1[0],
-            x1[:, 1:2] * P1[2] - P1[1],
-            x2[:, 0:1] * P2[2] - P2[0],
-            x2[:, 1:2] * P2[2] - P2[1],
-        ],
-        axis=1,
-    )  # (N, 4, 4)
-    _, _, Vt = np.linalg.svd(A)
-    return Vt[:, -1, :]
-
-
-def cameras_from_fundamental(F: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Canonical projective cameras P1 = [I | 0], P2 = [[e']ₓ F | e'] of F (x2ᵀ F x1 = 0)."""
-    U, _, _ = np.linalg.svd(F)
-    e2 = U[:, 2]  # Fᵀ e' = 0
-    ex = np.array([[0, -e2[2], e2[1]], [e2[2], 0, -e2[0]], [-e2[1], e2[0], 0]])
-    return np.eye(3, 4), np.c_[ex @ F, e2]
-
-
-def gold_standard_refine(
-    F: np.ndarray, x1: np.ndarray, x2: np.ndarray, max_nfev: int = 200
-) -> tuple[np.ndarray, float]:
-    """Reference Gold-Standard estimate (Hartley & Zisserman alg. 11.3), independent of EFNS:
-    ``scipy.optimize.least_squares`` (TRF, analytic sparse Jacobian) over P2 = [M | e] and the
-    homogeneous 3D points, P1 = [I | 0], started from F and DLT-triangulated points.
-
-    F (3, 3), x1, x2 (N, 2) pixels -> (F_refined (3, 3) unit norm, cost px²).  Slow (tens of
-    ms for 100 points): for tests and scripts, not the pipeline.
-    """
-    from scipy.optimize import least_squares
-    from scipy.sparse import csr_matrix
-
-    x1 = np.asarray(x1, float)
-    x2 = np.asarray(x2, float)
-    n = len(x1)
-    c1, c2 = x1.mean(0), x2.mean(0)
-    s = float(np.sqrt(np.mean(np.sum((np.r_[x1 - c1, x2 - c2]) ** 2, axis=1))))
-    H1 = np.array([[s, 0, c1[0]], [0, s, c1[1]], [0, 0, 1.0]])
-    H2 = np.array([[s, 0, c2[0]], [0, s, c2[1]], [0, 0, 1.0]])
-    y1, y2 = (x1 - c1) / s, (x2 - c2) / s
-    Fn = H2.T @ np.asarray(F, float) @ H1
-    P1, P2 = cameras_from_fundamental(Fn / np.linalg.norm(Fn))
-    X = _triangulate_dlt(P1, P2, y1, y2)
-    X *= np.sign(X[:, 3:4] + 1e-300)
-
-    rows_x = np.repeat(np.arange(4 * n).reshape(n, 4), 4, axis=1)  # (n, 16)
-    cols_x = 12 + np.tile(np.repeat(np.arange(4 * n).reshape(n, 1, 4), 4, axis=1).reshape(n, 16), 1)
-    rows_p = np.repeat(np.arange(4 * n).reshape(n, 4)[:, 2:], 12, axis=1)  # (n, 24)
-    cols_p = np.tile(np.arange(12), (n, 2))
-
-    def unpack(p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return p[:12].reshape(3, 4), p[12:].reshape(n, 4)
-
-    def fun(p: np.ndarray) -> np.ndarray:
-        Q2, Xh = unpack(p)
-        a = Xh @ P1.T
-        b = Xh @ Q2.T
-        return np.c_[a[:, :2] / a[:, 2:] - y1, b[:, :2] / b[:, 2:] - y2].ravel()
-
-    def jac(p: np.ndarray) -> csr_matrix:
-        Q2, Xh = unpack(p)
-        out = []
-        for P, y in ((P1, None), (Q2, None)):
-            a = Xh @ P.T  # (n, 3)
-            D = np.zeros((n, 2, 3))
-            D[:, 0, 0] = D[:, 1, 1] = 1 / a[:, 2]
-            D[:, :, 2] = -a[:, :2] / a[:, 2:] ** 2
-            out.append(D)
-        JX = np.concatenate([out[0] @ P1, out[1] @ Q2], axis=1)  # (n, 4, 4)
-        JP = (out[1][:, :, :, None] * Xh[:, None, None, :]).reshape(n, 2, 12)  # (n, 2, 12)
-        data = np.r_[JX.reshape(-1), JP.reshape(-1)]
-        rr = np.r_[rows_x.reshape(-1), rows_p.reshape(-1)]
-        cc = np.r_[cols_x.reshape(-1), cols_p.reshape(-1)]
-        return csr_matrix((data, (rr, cc)), shape=(4 * n, 12 + 4 * n))
-
-    p0 = np.r_[P2.ravel(), X.ravel()]
-    res = least_squares(fun, p0, jac=jac, method="trf", tr_solver="lsmr", x_scale="jac",
-                        ftol=1e-15, xtol=1e-15, gtol=1e-15, max_nfev=max_nfev)
-    Q2, _ = unpack(res.x)
-    M, e = Q2[:, :3], Q2[:, 3]
-    ex = np.array([[0, -e[2], e[1]], [e[2], 0, -e[0]], [-e[1], e[0], 0]])
-    Fr = np.linalg.inv(H2).T @ (ex @ M) @ np.linalg.inv(H1)
-    Fr /= np.linalg.norm(Fr)
-    return Fr, float(np.sum(res.fun**2) * s * s)

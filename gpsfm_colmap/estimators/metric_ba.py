@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 import pycolmap
 
-from gpsfm_colmap.log import logger
+from ..log import logger
 
 __all__ = [
     "MetricBAOptions",

@@ -68,6 +68,7 @@ import scipy.sparse
 import scipy.sparse.linalg
 
 from ..log import Ticker, logger
+from .linalg import normalize_rows
 from .triangulation import TriangulationOptions, triangulate_tracks
 
 __all__ = ["ProjectiveBAOptions", "ProjectiveBAInfo", "projective_bundle_adjustment"]
@@ -200,11 +201,6 @@ class _SingleThreadedBLAS:
             except Exception:
                 pass
         self.saved = []
-
-
-def _normalize_rows(a: np.ndarray) -> np.ndarray:
-    """Rows of ``a`` (k, d) scaled to unit norm."""
-    return a / np.linalg.norm(a, axis=1, keepdims=True)
 
 
 def _tangent_bases(p: np.ndarray) -> np.ndarray:
@@ -437,7 +433,8 @@ def _linearize(P: np.ndarray, X: np.ndarray, st: _Structure, opts: ProjectiveBAO
     Jp = np.matmul(JX, np.take(C, track, axis=0))
     Jpw = Jp * omega[:, None, None]
     # Observations are sorted by track: per-point sums are contiguous segments.
-    V = np.add.reduceat(np.matmul(Jpw.transpose(0, 2, 1), Jp).reshape(-1, 9), st.track_start, axis=0)
+    V = np.add.reduceat(np.matmul(Jpw.transpose(0, 2, 1), Jp).reshape(-1, 9), st.track_start,
+                        axis=0)
     V = V.reshape(m, 3, 3)
     g_p = np.add.reduceat(np.einsum("krt,kr->kt", Jpw, r), st.track_start, axis=0)
 
@@ -547,7 +544,8 @@ def _solve(lin: _Linearization, P: np.ndarray, X: np.ndarray, st: _Structure, la
             blocks = np.concatenate([Ud, -R12[off], -R12[off].transpose(0, 2, 1)])
             ii = (12 * bi[:, None, None] + np.arange(12)[None, :, None]).repeat(12, axis=2)
             kk = (12 * bk[:, None, None] + np.arange(12)[None, None, :]).repeat(12, axis=1)
-            S = scipy.sparse.csc_matrix((blocks.ravel(), (ii.ravel(), kk.ravel())), shape=(12 * n, 12 * n))
+            S = scipy.sparse.csc_matrix((blocks.ravel(), (ii.ravel(), kk.ravel())),
+                                        shape=(12 * n, 12 * n))
             dc = scipy.sparse.linalg.spsolve(S, rhs).reshape(n, 12)
     except (np.linalg.LinAlgError, ValueError, RuntimeError):
         return None
@@ -567,16 +565,20 @@ def _solve(lin: _Linearization, P: np.ndarray, X: np.ndarray, st: _Structure, la
 
 def _retract(P: np.ndarray, X: np.ndarray, dP: np.ndarray, dp: np.ndarray, C: np.ndarray):
     n = len(P)
-    P_new = _normalize_rows((P + dP).reshape(n, 12)).reshape(n, 3, 4)
-    X_new = _normalize_rows(X + np.einsum("mit,mt->mi", C, dp))
+    P_new = normalize_rows((P + dP).reshape(n, 12)).reshape(n, 3, 4)
+    X_new = normalize_rows(X + np.einsum("mit,mt->mi", C, dp))
     return P_new, X_new
 
 
 def _levenberg_marquardt(P, Xl, st: _Structure, opts: ProjectiveBAOptions, max_iterations: int,
                          history: list[float]):
     if opts.depth_flips not in ("allow", "freeze", "reject"):
-        raise ValueError(f"depth_flips must be 'allow', 'freeze' or 'reject', not {opts.depth_flips!r}")
-    """LM on (P (n,3,4), Xl (m,4) local points); returns P, Xl, iterations, accepted, converged, why."""
+        raise ValueError("depth_flips must be 'allow', 'freeze' or 'reject', "
+                         f"not {opts.depth_flips!r}")
+    """LM on (P (n,3,4), Xl (m,4) local points).
+
+    Returns P, Xl, iterations, accepted, converged, why.
+    """
     if len(st.sel) == 0:
         return P, Xl, 0, 0, True, "no_observations"
     lin = _linearize(P, Xl, st, opts)
@@ -617,7 +619,8 @@ def _levenberg_marquardt(P, Xl, st: _Structure, opts: ProjectiveBAOptions, max_i
                 cost_new, sign_new, _, proj_new = _cost(P_new, X_new, st, opts)
                 flips = 0  # flips left now come from the cameras' moves: allowed
             logger.debug("LM %d: cost %.6g -> %.6g, gain %.3g, lambda %.3g, %d depth flips",
-                         it, lin.cost, cost_new, (lin.cost - cost_new) / pred if pred > 0 else np.nan, lam, flips)
+                         it, lin.cost, cost_new,
+                         (lin.cost - cost_new) / pred if pred > 0 else np.nan, lam, flips)
             if opts.depth_flips == "allow":
                 flips = 0
             gain = (lin.cost - cost_new) / pred if pred > 0 else -1.0
@@ -705,7 +708,7 @@ def _bundle_adjust(P, X, obs_view, obs_track, obs_xy, opts: ProjectiveBAOptions,
     t0 = time.perf_counter()
     P = np.asarray(P, dtype=float)
     n = len(P)
-    P = _normalize_rows(P.reshape(n, 12)).reshape(n, 3, 4)
+    P = normalize_rows(P.reshape(n, 12)).reshape(n, 3, 4)
     X = np.array(X, dtype=float, copy=True)
     n_tracks = len(X)
     norm = np.linalg.norm(X, axis=1)
@@ -720,7 +723,8 @@ def _bundle_adjust(P, X, obs_view, obs_track, obs_xy, opts: ProjectiveBAOptions,
     history: list[float] = []
     st = _build_structure(n, X, obs_view, obs_track, obs_xy, mask, opts.huber_delta)
     Xl = X[st.tracks]
-    P, Xl, it, acc, converged, why = _levenberg_marquardt(P, Xl, st, opts, opts.max_iterations, history)
+    P, Xl, it, acc, converged, why = _levenberg_marquardt(P, Xl, st, opts, opts.max_iterations,
+                                                          history)
     X[st.tracks] = Xl
     initial_cost = history[0] if history else 0.0
     logger.debug("projective BA: %d iterations (%d accepted), cost %.6g -> %.6g, %s",
@@ -730,7 +734,8 @@ def _bundle_adjust(P, X, obs_view, obs_track, obs_xy, opts: ProjectiveBAOptions,
         use = np.all(np.isfinite(obs_xy), axis=1)
         if mask is not None:
             use &= mask
-        X_tri, ok = triangulate_tracks(P, obs_view, obs_track, obs_xy, n_tracks, opts.triangulation, use)
+        X_tri, ok = triangulate_tracks(P, obs_view, obs_track, obs_xy, n_tracks,
+                                       opts.triangulation, use)
         X_tri[~ok] = np.nan
         c_old = _track_costs(P, X, obs_view, obs_track, obs_xy, use, n_tracks, opts)
         c_new = _track_costs(P, X_tri, obs_view, obs_track, obs_xy, use, n_tracks, opts)
@@ -745,7 +750,8 @@ def _bundle_adjust(P, X, obs_view, obs_track, obs_xy, opts: ProjectiveBAOptions,
             if np.any(take & ~in_st):
                 st = _build_structure(n, X, obs_view, obs_track, obs_xy, mask, opts.huber_delta)
             Xl = X[st.tracks]
-            P, Xl, it2, acc2, _, _ = _levenberg_marquardt(P, Xl, st, opts, opts.refine_iterations, history)
+            P, Xl, it2, acc2, _, _ = _levenberg_marquardt(P, Xl, st, opts,
+                                                          opts.refine_iterations, history)
             X[st.tracks] = Xl
             it, acc = it + it2, acc + acc2
     residuals = _residuals(P, X, obs_view, obs_track, obs_xy, opts.min_depth)

@@ -33,7 +33,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.optimize import least_squares
 
-from gpsfm_colmap.log import logger
+from ..log import logger
 
 __all__ = [
     "SelfCalibrationOptions",
@@ -98,7 +98,8 @@ class SelfCalibrationResult:
     ``t`` (n, 3): ``P_i H ∝ K_i [R_i | t_i]``.
     ``X`` (m, 3) metric points, NaN rows where the input was NaN or maps to infinity.
     ``focal`` (n_cameras,): refined focal length per camera group (pixels).
-    ``info``: diagnostics (cost, residuals, candidate used, cheirality fractions, ...).
+    ``method``, ``reliable``, ``alternatives``: see the fields; ``info``: diagnostics (cost,
+    residuals, candidates tried, cheirality fractions, ...).
     """
 
     H: np.ndarray
@@ -107,6 +108,13 @@ class SelfCalibrationResult:
     t: np.ndarray
     X: np.ndarray
     focal: np.ndarray
+    #: How the upgrade was found: "linear_adq", "focal_grid:<f>px", "fixed_focal:<f>px", ...
+    method: str = ""
+    #: The calibration constraints fit and the points lie in front of the cameras; when False
+    #: the caller ranks ``alternatives`` on the images.
+    reliable: bool = True
+    #: Other upgrades, best first, when this one is not reliable (each with reliable=False).
+    alternatives: list["SelfCalibrationResult"] = field(default_factory=list)
     info: dict = field(default_factory=dict)
 
 
@@ -384,6 +392,28 @@ class _Problem:
         return theta
 
 
+def _focal_text(focal: np.ndarray) -> str:
+    """The focal lengths for the log: one per database camera, or a summary of many."""
+    f = np.asarray(focal, dtype=float)
+    f = f[np.isfinite(f)]
+    if f.size == 1:
+        return f"focal length {f[0]:.1f} px (one camera)"
+    if f.size <= 8:
+        return f"focal length per camera ({f.size} cameras): " + ", ".join(
+            f"{v:.1f}" for v in f) + " px"
+    return (f"focal lengths of {f.size} cameras: median {np.median(f):.1f} px, "
+            f"{f.min():.1f} to {f.max():.1f} px")
+
+
+def _start_text(name: str) -> str:
+    """The start value a refinement began from, in words (``linear_adq``, ``focal_grid:Npx``)."""
+    if name.startswith("focal_grid:"):
+        return "a focal-length guess of " + name.split(":", 1)[1].replace("px", " px")
+    if name.startswith("linear"):
+        return "the linear estimate of the absolute dual quadric"
+    return name
+
+
 def _cheirality_fraction(Pm: np.ndarray, Xm: np.ndarray, obs: tuple | None) -> float:
     """Fraction of (camera, point) pairs with positive depth, ``Pm`` (n, 3, 4) metric, ``Xm``
     (m, 4) metric homogeneous; over the observations when ``obs`` is given, else over all pairs."""
@@ -596,9 +626,13 @@ def self_calibrate(
         residual_rms=float(np.sqrt(np.mean(r ** 2))),
         scale_median_camera_distance=d,
     )
-    logger.info("self-calibration: %s, focal %s, cost %.3g, cheirality %.3f%s",
-                best["name"], np.array2string(focal[:5], precision=1), best["cost"], frac,
-                " (reflected)" if reflected else "")
+    logger.info("self-calibration: %s; %.1f %% of the observed points in front of their cameras%s; "
+                "calibration constraints fit to RMS %.2g (%s %g); started from %s",
+                _focal_text(focal), 100.0 * frac,
+                " (after mirroring the upgrade: its sign is arbitrary, this is expected)"
+                if reflected else "", info["residual_rms"],
+                "consistent: at most" if info["residual_rms"] <= opt.max_residual_rms else
+                "inconsistent: above", opt.max_residual_rms, _start_text(best["name"]))
     info["reference_image_index"] = ref
     info["ok"] = bool(info["residual_rms"] <= opt.max_residual_rms
                       and frac >= opt.min_cheirality)
@@ -620,6 +654,7 @@ def self_calibrate(
             alternatives.append(SelfCalibrationResult(
                 H=H_c, K=K_c[inv_perm], R=R_c[inv_perm], t=t_c[inv_perm], X=X_c,
                 focal=np.exp(prob.group_log_focal(c["theta"])) * f0_cam,
+                method=c["name"], reliable=False,
                 info=dict(method=c["name"], cost=c["cost"], ok=False)))
         # An inconsistent projective reconstruction (e.g. a near-planar scene, whose projective
         # frame is poorly fixed by the images) pulls every refinement into one wrong minimum.
@@ -634,7 +669,9 @@ def self_calibrate(
             alternatives.append(SelfCalibrationResult(
                 H=H_c, K=K_c[inv_perm], R=R_c[inv_perm], t=t_c[inv_perm], X=X_c,
                 focal=np.exp(prob.group_log_focal(th)) * f0_cam,
+                method=f"fixed_focal:{g * f0[0]:.0f}px", reliable=False,
                 info=dict(method=f"fixed_focal:{g * f0[0]:.0f}px", ok=False)))
         info["alternatives"] = alternatives
     return SelfCalibrationResult(H=H, K=K[inv_perm], R=R[inv_perm], t=t[inv_perm], X=Xm,
-                                 focal=focal, info=info)
+                                 focal=focal, method=best["name"], reliable=info["ok"],
+                                 alternatives=list(info.get("alternatives", [])), info=info)

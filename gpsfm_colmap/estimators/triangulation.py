@@ -17,7 +17,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-__all__ = ["TriangulationOptions", "triangulate_tracks", "segment_sum"]
+__all__ = ["TriangulationOptions", "triangulate_tracks", "segment_sum", "triangulate_metric",
+           "metric_cameras"]
 
 
 @dataclass
@@ -137,3 +138,57 @@ def triangulate_tracks(
     X[idx] = Xk[idx]
     ok = good
     return X, ok
+
+
+def triangulate_metric(K: np.ndarray, R: np.ndarray, t: np.ndarray, sizes: np.ndarray,
+                       obs_view: np.ndarray, obs_track: np.ndarray, obs_xy: np.ndarray,
+                       n_tracks: int, max_error_px: float, obs_mask: np.ndarray | None = None
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """Every track triangulated from metric cameras K_i [R_i | t_i].
+
+    Linear (DLT, the projective core's batched triangulation) in image coordinates centred and
+    scaled by max(w, h) for conditioning.  Observations reprojecting worse than ``max_error_px``
+    or behind their camera are dropped and their tracks re-triangulated once.
+
+    Returns X (n_tracks, 3) (NaN where fewer than 2 good observations remain) and
+    obs_ok (n_obs,) bool.
+    """
+    T = np.zeros((len(K), 3, 3))
+    s = sizes.max(axis=1)
+    T[:, 0, 0] = T[:, 1, 1] = 1.0 / s
+    T[:, :2, 2] = -sizes / 2 / s[:, None]
+    T[:, 2, 2] = 1.0
+    P = K @ np.concatenate([R, t[:, :, None]], axis=2)                   # (n, 3, 4)
+    Pn = T @ P
+    xn = (obs_xy - sizes[obs_view] / 2) / s[obs_view, None]
+    obs_ok = np.ones(len(obs_view), bool) if obs_mask is None else np.asarray(obs_mask).copy()
+    X = np.full((n_tracks, 3), np.nan)
+    for _ in range(2):
+        Xh, ok = triangulate_tracks(Pn, obs_view, obs_track, xn, n_tracks, obs_mask=obs_ok)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            X = Xh[:, :3] / Xh[:, 3:4]
+        X[~ok | ~np.isfinite(X).all(axis=1)] = np.nan
+        proj = np.einsum("kij,kj->ki", P[obs_view], np.c_[X[obs_track], np.ones(len(obs_view))])
+        with np.errstate(divide="ignore", invalid="ignore"):
+            err = np.linalg.norm(proj[:, :2] / proj[:, 2:3] - obs_xy, axis=1)
+        good = (proj[:, 2] > 0) & (err <= max_error_px)
+        good &= np.isfinite(err)
+        if np.array_equal(good & obs_ok, obs_ok):
+            break
+        obs_ok &= good
+    count = np.bincount(obs_track[obs_ok], minlength=n_tracks)
+    X[count < 2] = np.nan
+    obs_ok &= count[obs_track] >= 2
+    return X, obs_ok
+
+
+def metric_cameras(rec, image_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """K (n, 3, 3), R (n, 3, 3), t (n, 3) of ``image_ids`` in a pycolmap reconstruction."""
+    K, R, t = [], [], []
+    for image_id in image_ids:
+        im = rec.image(int(image_id))
+        pose = im.cam_from_world()
+        K.append(rec.camera(im.camera_id).calibration_matrix())
+        R.append(pose.rotation.matrix())
+        t.append(pose.translation)
+    return np.array(K), np.array(R), np.array(t)

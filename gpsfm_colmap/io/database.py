@@ -27,9 +27,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..estimators.efns import sampson_distance
 from ..errors import DatabaseError, UserError
 from ..log import logger
+from ..scene.image_pair import Pair, image_ids_from_pair_id
+from ..scene.image_pair import pair_id_from_image_ids as pair_id_from_image_ids  # re-exported
 
 #: two_view_geometries.config values (COLMAP's TwoViewGeometry::ConfigurationType).
 CONFIG_NAMES: dict[int, str] = {
@@ -73,25 +74,6 @@ class Image:
 
 
 @dataclass
-class Pair:
-    """A verified image pair (one row of ``two_view_geometries``)."""
-
-    image_id1: int
-    image_id2: int
-    config: int
-    F: np.ndarray | None  #: (3, 3) with x2^T F x1 = 0, or None when absent
-    matches: np.ndarray  #: (K, 2) uint32 inlier keypoint indices in image_id1, image_id2
-
-    @property
-    def pair_id(self) -> int:
-        return pair_id_from_image_ids(self.image_id1, self.image_id2)
-
-    @property
-    def num_inliers(self) -> int:
-        return int(self.matches.shape[0])
-
-
-@dataclass
 class ReadOptions:
     """Which verified pairs may serve the mapper."""
 
@@ -104,14 +86,24 @@ class ReadOptions:
     #: Seconds to wait for a database locked by a writer (COLMAP still running) before giving
     #: up with a clear message.
     lock_timeout_s: float = 30.0
-    #: A pair whose inlier matches mostly disagree with its own F is damaged (its F or its
-    #: matches were replaced): excluded when fewer than ``min_consistent_fraction`` of its
-    #: matches lie within ``consistency_px`` (Sampson distance, pixels) of their epipolar lines.
-    #: COLMAP's inliers lie within its max_error (4 px) of the model; calibrated pairs measured
-    #: in distorted pixels stray further (a few percent beyond 8 px on Sceaux), hence the slack.
-    #: 0 disables the check.
-    min_consistent_fraction: float = 0.5
-    consistency_px: float = 8.0
+    # The geometric check (matches that disagree with their own F) is not the reader's:
+    # gpsfm_colmap.processors.pair_filter (PairFilterOptions).
+
+
+#: The longest wait for a locked database that an option may ask for (one day).
+MAX_LOCK_TIMEOUT_S = 86400.0
+
+
+def check_lock_timeout(timeout_s: float) -> float:
+    """``timeout_s`` (seconds) as a float; :class:`UserError` unless 0 <= it <= 86400."""
+    try:
+        t = float(timeout_s)
+    except (TypeError, ValueError):
+        t = float("nan")
+    if not (0.0 <= t <= MAX_LOCK_TIMEOUT_S):
+        raise UserError("Invalid option: database_lock_timeout must be between 0 and "
+                        f"{MAX_LOCK_TIMEOUT_S:g} s.")
+    return t
 
 
 @dataclass
@@ -132,20 +124,6 @@ class DatabaseData:
     @property
     def usable_pairs(self) -> list[Pair]:
         return self.pairs
-
-
-def pair_id_from_image_ids(image_id1: int, image_id2: int) -> int:
-    """COLMAP's pair id (pycolmap's own function, so the convention cannot drift)."""
-    import pycolmap
-
-    return int(pycolmap.image_pair_to_pair_id(int(image_id1), int(image_id2)))
-
-
-def image_ids_from_pair_id(pair_id: int) -> tuple[int, int]:
-    import pycolmap
-
-    id1, id2 = pycolmap.pair_id_to_image_pair(int(pair_id))
-    return int(id1), int(id2)
 
 
 def _camera_model_name(model_id: int) -> str:
@@ -193,17 +171,29 @@ class ReadOnlyDatabase:
     a folder the user cannot write, where SQLite needs the ``-shm`` file), the database and its
     ``-wal`` are copied to a temporary folder and the copy is read; the user's files are never
     opened for writing either way.
+
+    The folder is left as it was found.  A WAL-mode database (COLMAP's) with no ``-wal`` file is
+    opened with ``immutable=1``: a ``mode=ro`` open would create ``-wal`` and ``-shm`` files
+    beside it that a read-only connection cannot remove on closing.  No ``-wal`` means no
+    connection has the database open (SQLite keeps one while it has) and the file alone holds
+    everything; a writer that starts meanwhile is not locked out, so the file is checked on the
+    way out and a change during the read is an error (:meth:`changed`).  With a ``-wal`` (a
+    program has it open, or left data in it) the ordinary ``mode=ro`` open reads the ``-wal``
+    too; those files were there already, and nothing is ever deleted.
     """
 
     def __init__(self, path: str | os.PathLike, timeout_s: float = 30.0) -> None:
         self.path = check_database_path(path)
         self.timeout_s = timeout_s
         self._tmpdir: str | None = None
+        self._immutable_state: tuple | None = None  # the file's stat when read with immutable=1
         self.conn: sqlite3.Connection | None = None
         self.conn = self._connect()
 
-    def _open(self, p: Path, timeout_s: float = 0.0) -> sqlite3.Connection:
-        conn = sqlite3.connect(f"{p.resolve().as_uri()}?mode=ro", uri=True, timeout=timeout_s,
+    def _open(self, p: Path, timeout_s: float = 0.0, immutable: bool = False
+              ) -> sqlite3.Connection:
+        flags = "mode=ro&immutable=1" if immutable else "mode=ro"
+        conn = sqlite3.connect(f"{p.resolve().as_uri()}?{flags}", uri=True, timeout=timeout_s,
                                isolation_level=None)
         try:
             # One read transaction for the whole read: a consistent snapshot, and a writer
@@ -242,6 +232,14 @@ class ReadOnlyDatabase:
                 time.sleep(min(0.2, max(0.0, deadline - time.monotonic())))
 
     def _connect(self) -> sqlite3.Connection:
+        if _is_wal_mode(self.path) and not _sidecar(self.path, "-wal").exists():
+            state = _file_state(self.path)
+            try:
+                conn = self._open(self.path, immutable=True)
+                self._immutable_state = state
+                return conn
+            except sqlite3.DatabaseError as e:  # the ordinary open reports it
+                logger.debug("immutable open of %s failed (%s)", self.path, e)
         try:
             return self._open_waiting(self.path)
         except sqlite3.DatabaseError as e:
@@ -279,11 +277,44 @@ class ReadOnlyDatabase:
             shutil.rmtree(self._tmpdir, ignore_errors=True)
             self._tmpdir = None
 
+    def changed(self) -> bool:
+        """True when a file read with ``immutable=1`` is no longer the file that was opened (a
+        program wrote it meanwhile: what was read may mix two states)."""
+        return self._immutable_state is not None and _file_state(self.path) != self._immutable_state
+
     def __enter__(self) -> "ReadOnlyDatabase":
         return self
 
-    def __exit__(self, *exc: object) -> None:
+    def __exit__(self, exc_type: type | None, *exc: object) -> None:
+        changed = self.changed()
         self.close()
+        if changed and (exc_type is None or issubclass(exc_type, Exception)):
+            raise DatabaseError(
+                f"Database {self.path} was changed by another program while it was read; run "
+                "again when COLMAP has finished writing it.") from None
+
+
+def _sidecar(path: Path, suffix: str) -> Path:
+    """``DB-wal``, ``DB-shm`` or ``DB-journal`` beside the database file ``DB``."""
+    return path.with_name(path.name + suffix)
+
+
+def _is_wal_mode(path: Path) -> bool:
+    """The database file's header says WAL mode (read and write versions 2, bytes 18-19)."""
+    try:
+        with open(path, "rb") as f:
+            header = f.read(20)
+    except OSError:
+        return False
+    return len(header) == 20 and header[18] == 2 and header[19] == 2
+
+
+def _file_state(path: Path) -> tuple:
+    try:
+        st = os.stat(path)
+    except OSError:
+        return ()
+    return (st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
 
 
 def _blob_array(blob: object, dtype: type, rows: int, cols: int) -> np.ndarray | None:
@@ -554,11 +585,6 @@ def _read_tables(
         if matches.shape[0] < options.min_num_inliers:
             excluded[f"fewer than {options.min_num_inliers} inliers"] += 1
             continue
-        if options.min_consistent_fraction > 0 and matches.shape[0]:
-            d = sampson_distance(F, kp1[matches[:, 0]], kp2[matches[:, 1]])
-            if np.mean(d <= options.consistency_px) < options.min_consistent_fraction:
-                excluded["inlier matches disagree with its F"] += 1
-                continue
         seen.add((id1, id2))
         pairs.append(Pair(id1, id2, config, F, np.ascontiguousarray(matches)))
     pairs.sort(key=lambda p: p.pair_id)

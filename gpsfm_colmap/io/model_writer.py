@@ -12,17 +12,14 @@ from __future__ import annotations
 
 import os
 import shutil
-import signal
 import tempfile
-import threading
-from collections.abc import Iterator
-from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import UserError
 from ..log import logger
+from ..signals import signals_deferred
 
 
 def prepare_output_path(output_path: str | os.PathLike, overwrite: bool = False) -> Path:
@@ -50,7 +47,7 @@ def prepare_output_path(output_path: str | os.PathLike, overwrite: bool = False)
     if existing and not overwrite:
         raise UserError(
             f"Output folder {out} already holds models ({', '.join(existing)}); "
-            "choose another --output_path or pass --overwrite."
+            "choose another --output_path or pass --overwrite 1."
         )
     return out
 
@@ -65,39 +62,19 @@ def write_models(
     ``projective_cameras.txt`` in the same folder.  Models of an earlier run in ``output_path``
     with higher indices are removed (``prepare_output_path`` asked for ``overwrite``).
     """
-    with _signals_deferred():
+    with signals_deferred("writing the models"):
         return _write_models(models, output_path, binary, projective)
 
 
-@contextmanager
-def _signals_deferred() -> Iterator[None]:
-    """Hold SIGINT/SIGTERM/SIGHUP back meanwhile; re-raise the first one afterwards."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    names = ("SIGINT", "SIGTERM", "SIGHUP")
-    sigs = [getattr(signal, n) for n in names if hasattr(signal, n)]
-    pending: list[int] = []
+def folder_mode() -> int:
+    """Permission bits of a new folder under the current umask (``0o777 & ~umask``, as mkdir).
 
-    def hold(signum: int, frame: object) -> None:
-        if not pending:
-            logger.warning("%s received: finishing writing the models first",
-                           signal.Signals(signum).name)
-        pending.append(signum)
-
-    old = {}
-    for s in sigs:
-        h = signal.getsignal(s)
-        if h is signal.SIG_IGN or h is None:
-            continue
-        old[s] = signal.signal(s, hold)
-    try:
-        yield
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
-        if pending:
-            signal.raise_signal(pending[0])
+    ``tempfile.mkdtemp`` makes 0700 folders whatever the umask; a published model or report is
+    given these bits instead, as COLMAP's own folders have (0755 under the usual umask 022).
+    """
+    mask = os.umask(0o077)  # reading the umask means setting it: put it straight back
+    os.umask(mask)
+    return 0o777 & ~mask
 
 
 def publish_folder(tmp: Path, final: Path) -> None:
@@ -131,6 +108,7 @@ def _write_models(
                 rec.write_text(str(tmp))
             if projective is not None and k < len(projective):
                 _write_projective(tmp / "projective_cameras.txt", projective[k])
+            os.chmod(tmp, folder_mode())  # mkdtemp makes it 0700
             final = output_path / str(k)
             publish_folder(tmp, final)
         except BaseException:
@@ -148,5 +126,7 @@ def _write_projective(path: Path, cameras: dict[str, np.ndarray]) -> None:
     with open(path, "w") as f:
         f.write("# Projective cameras after projective bundle adjustment, pixel coordinates:\n")
         f.write("# IMAGE_NAME P11 P12 P13 P14 P21 ... P34   (x ~ P X)\n")
+        f.write("# X: the projective reconstruction's frame, not the model's coordinates (one 4x4 "
+                "H gives P H ~ K [R | t] of the model's images)\n")
         for name, P in cameras.items():
             f.write(name + " " + " ".join(f"{v:.17g}" for v in np.asarray(P).ravel()) + "\n")

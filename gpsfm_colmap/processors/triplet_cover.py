@@ -29,10 +29,10 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components, minimum_spanning_tree
 
-from gpsfm_colmap.estimators.admm import triplet_consistency
-from gpsfm_colmap.estimators.cameras import cameras_from_nview
-from gpsfm_colmap.log import logger, progress
-from gpsfm_colmap.scene.nview import NViewMatrix
+from ..estimators.admm import triplet_consistency
+from ..estimators.cameras import cameras_from_nview
+from ..log import logger, progress
+from ..scene.nview import NViewMatrix
 
 
 @dataclass

@@ -8,7 +8,7 @@ with exactly three positive and three negative eigenvalues and every 3×3n block
 View graphs of hundreds of images never need the dense matrix: :class:`NViewMatrix` keeps the
 blocks of the measured pairs ``(i, j)``, ``i < j`` only, and gathers the 9×9 matrices of triplets
 (``triplet_matrices``) in one fancy-indexing call.  ``to_dense`` exists for tests and small
-problems.
+problems (``gpsfm_colmap.estimators.reference.theorem1`` checks Theorem 1 on a dense matrix).
 """
 
 from __future__ import annotations
@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from gpsfm_colmap.errors import UserError
+from ..errors import UserError
 
 #: Slot order of the three pairs of a sorted triplet (a, b, c): (a, b), (a, c), (b, c).
 TRIPLET_SLOTS: tuple[tuple[int, int], ...] = ((0, 1), (0, 2), (1, 2))
@@ -154,42 +154,6 @@ def fundamental_from_cameras(Pi: np.ndarray, Pj: np.ndarray) -> np.ndarray:
     tj = np.linalg.solve(Aj, Pj[..., 3:])[..., 0]
     Ai_inv_T = np.linalg.inv(Ai).swapaxes(-1, -2)
     return Ai_inv_T @ skew(ti - tj) @ np.linalg.inv(Aj)
-
-
-@dataclass
-class Theorem1Report:
-    """Theorem 1 diagnostics of a dense n-view matrix (all ratios relative to σ1 or σ_k)."""
-
-    symmetric: bool
-    zero_diagonal: bool
-    sigma_ratio: float          # σ7/σ6 (0 when rank ≤ 6 exactly)
-    n_positive: int             # eigenvalues > tol·σ1
-    n_negative: int             # eigenvalues < −tol·σ1
-    block_row_ratio: float      # min over the 3×3n block rows of σ3/σ1 (rank 3 when > tol)
-    consistent: bool
-
-
-def theorem1(F: np.ndarray, tol: float = 1e-8) -> Theorem1Report:
-    """Check Theorem 1 on a dense symmetric (3n, 3n) matrix (n ≥ 3).
-
-    Rank 6 means σ7/σ6 < tol; the signature counts eigenvalues beyond ±tol·σ1; every block row
-    has rank 3 when its σ3/σ1 > tol.
-    """
-    F = np.asarray(F, dtype=np.float64)
-    n = F.shape[0] // 3
-    scale = np.abs(F).max() or 1.0
-    sym = bool(np.abs(F - F.T).max() <= 1e-12 * scale)
-    Fb = F.reshape(n, 3, n, 3)
-    diag = bool(max(np.abs(Fb[i, :, i, :]).max() for i in range(n)) <= 1e-12 * scale)
-    lam = np.linalg.eigvalsh((F + F.T) / 2)
-    s = np.sort(np.abs(lam))[::-1]
-    ratio = float(s[6] / s[5]) if len(s) > 6 and s[5] > 0 else 0.0
-    npos, nneg = int((lam > tol * s[0]).sum()), int((lam < -tol * s[0]).sum())
-    rows = F.reshape(n, 3, 3 * n)
-    sv = np.linalg.svd(rows, compute_uv=False)
-    row_ratio = float((sv[:, 2] / sv[:, 0]).min())
-    ok = sym and diag and ratio < tol and npos == 3 and nneg == 3 and row_ratio > tol
-    return Theorem1Report(sym, diag, ratio, npos, nneg, row_ratio, ok)
 
 
 def sigma_ratio(T: np.ndarray) -> np.ndarray:

@@ -2,9 +2,13 @@
 
 Every (image, keypoint) is a node and every inlier match an edge; a track is a connected
 component (``scipy.sparse.csgraph.connected_components``).  A component that meets the same image
-twice is ambiguous there: **the observations in that image are dropped** (we cannot tell which
-keypoint is the right one), the rest of the track is kept, and the track is dropped when fewer
-than ``min_track_length`` images remain.  Both are counted in :class:`Tracks`.
+twice was glued by a wrong match (repeated structure: one wrong pair glues many tracks).  Such
+components are built again **conflict-aware**: their matches are united strongest pair first
+(most inliers), and a union that would put one track twice in an image is refused and counted
+(``Tracks.num_refused_unions``), so the wrong matches split off instead of poisoning the track.
+What still meets an image twice (only with ``conflict_aware=False``) is ambiguous there: the
+observations in that image are dropped, and the track too when fewer than ``min_track_length``
+images remain.  Everything is counted in :class:`Tracks`.
 """
 
 from __future__ import annotations
@@ -16,12 +20,14 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-from ..io.database import Pair
+from .image_pair import Pair
 
 
 @dataclass
 class TrackOptions:
     min_track_length: int = 2
+    #: Rebuild components that meet an image twice, refusing the unions that cause it.
+    conflict_aware: bool = True
 
 
 @dataclass
@@ -37,6 +43,7 @@ class Tracks:
         num_conflicting: tracks that met an image more than once.
         num_dropped_observations: observations dropped for such conflicts.
         num_dropped_tracks: components dropped for being shorter than the minimum length.
+        num_refused_unions: matches the conflict-aware union refused.
     """
 
     obs_image_id: np.ndarray
@@ -47,6 +54,7 @@ class Tracks:
     num_conflicting: int = 0
     num_dropped_observations: int = 0
     num_dropped_tracks: int = 0
+    num_refused_unions: int = 0  #: matches not united: they would put a track twice in an image
 
     @property
     def lengths(self) -> np.ndarray:
@@ -98,6 +106,8 @@ def build_tracks(
     ]
     if not edges or n_nodes == 0:
         return empty
+    # strongest pair first: the order in which the conflict-aware union takes the matches
+    strength = np.concatenate([np.full(e[0].size, -e[0].size) for e in edges])
     a = np.concatenate([e[0] for e in edges])
     b = np.concatenate([e[1] for e in edges])
     graph = sp.coo_matrix((np.ones(a.size, np.int8), (a, b)), shape=(n_nodes, n_nodes)).tocsr()
@@ -107,6 +117,10 @@ def build_tracks(
     node_image = image_ids[node_image_pos]
     node_kp = nodes - (np.cumsum(sizes) - sizes)[node_image_pos]
     node_label = label[nodes]
+    refused = 0
+    if options.conflict_aware:
+        node_label, refused = _split_conflicts(nodes, node_image, node_label, a, b, strength,
+                                               label, n_nodes)
 
     # Observations of one component in the same image are ambiguous: drop them all.
     order = np.lexsort((node_kp, node_image, node_label))
@@ -141,4 +155,63 @@ def build_tracks(
         num_conflicting=num_conflicting,
         num_dropped_observations=num_dropped_obs,
         num_dropped_tracks=num_dropped_tracks,
+        num_refused_unions=refused,
     )
+
+
+def _split_conflicts(nodes: np.ndarray, node_image: np.ndarray, node_label: np.ndarray,
+                     a: np.ndarray, b: np.ndarray, strength: np.ndarray, label: np.ndarray,
+                     n_nodes: int) -> tuple[np.ndarray, int]:
+    """New labels (n_nodes_used,) where the components that meet an image twice are rebuilt by
+    a union-find that refuses unions putting one track twice in an image; and the number of
+    refused matches.
+
+    Only the conflicting components (a small share on ordinary scenes) go through the Python
+    union-find, which scipy has no equivalent of; the others keep their label.
+    """
+    order = np.lexsort((node_image, node_label))
+    lab_s, img_s = node_label[order], node_image[order]
+    same = (lab_s[1:] == lab_s[:-1]) & (img_s[1:] == img_s[:-1])
+    bad_labels = np.unique(lab_s[1:][same])
+    if bad_labels.size == 0:
+        return node_label, 0
+    bad = np.zeros(label.max() + 1, bool)
+    bad[bad_labels] = True
+    sel = np.flatnonzero(bad[label[a]])
+    sel = sel[np.argsort(strength[sel], kind="stable")]
+    image_of = np.full(n_nodes, -1, np.int64)
+    image_of[nodes] = node_image
+    parent: dict[int, int] = {}
+    images: dict[int, set] = {}
+
+    def find(x: int) -> int:
+        root = x
+        while parent.get(root, root) != root:
+            root = parent[root]
+        while parent.get(x, x) != root:  # path compression
+            parent[x], x = root, parent[x]
+        return root
+
+    refused = 0
+    for u, v in zip(a[sel].tolist(), b[sel].tolist()):
+        ru, rv = find(u), find(v)
+        if ru == rv:
+            continue
+        iu = images.get(ru) or {int(image_of[u])}
+        iv = images.get(rv) or {int(image_of[v])}
+        if iu & iv:
+            refused += 1
+            continue
+        if len(iu) < len(iv):
+            ru, rv, iu, iv = rv, ru, iv, iu
+        parent[rv] = ru
+        iu |= iv
+        images[ru] = iu
+        images.pop(rv, None)
+    new_label = node_label.copy()
+    in_bad = bad[node_label]
+    roots = np.array([find(int(x)) for x in nodes[in_bad]], np.int64)
+    # fresh labels beyond the existing ones for the rebuilt components
+    _, inv = np.unique(roots, return_inverse=True)
+    new_label[in_bad] = label.max() + 1 + inv
+    return new_label, refused

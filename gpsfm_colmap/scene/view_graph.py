@@ -8,7 +8,7 @@ import numpy as np
 import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 
-from ..io.database import Pair
+from .image_pair import Pair
 
 
 @dataclass

@@ -1,0 +1,177 @@
+"""Verification of a model against its verified pairs: right models pass, misplaced, twisted
+and folded cameras fail, and the mapper never returns or writes a failed model as a success."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pycolmap
+import pytest
+
+from gpsfm_colmap.controllers.demo import make_demo_database
+from gpsfm_colmap.controllers.mapper import MapperOptions, reconstruct, verify_and_repair
+from gpsfm_colmap.errors import UnverifiedModelError
+from gpsfm_colmap.estimators.metric_ba import MetricBAOptions
+from gpsfm_colmap.evaluation import compare_to_ground_truth
+from gpsfm_colmap.io.database import read_database, write_sanitized_copy
+from gpsfm_colmap.processors.verification import (VerificationOptions, verified_images,
+                                                  verify_model)
+from conftest import sha256
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    d = tmp_path_factory.mktemp("verify")
+    truth = make_demo_database(d / "database.db", num_images=12, num_points=800, seed=5)
+    return d / "database.db", truth, read_database(d / "database.db")
+
+
+def _copy(rec):
+    return pycolmap.Reconstruction(rec)
+
+
+def _set_pose(rec, image_id, R, t):
+    im = rec.image(image_id)
+    rec.frame(im.frame_id).set_cam_from_world(
+        im.camera_id, pycolmap.Rigid3d(pycolmap.Rotation3d(R), np.asarray(t, float)))
+
+
+def _pose(rec, image_id):
+    p = rec.image(image_id).cam_from_world()
+    return p.rotation.matrix(), np.asarray(p.translation)
+
+
+def _rot(axis, deg):
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_rotvec(np.radians(deg) * np.asarray(axis, float)
+                                / np.linalg.norm(axis)).as_matrix()
+
+
+def test_true_model_passes(scene):
+    _, truth, data = scene
+    v = verify_model(truth, data.pairs, data.keypoints)
+    assert v.passed
+    assert v.model_agreement > 0.95
+    assert not v.disagreeing_pairs
+    assert len(v.images) == truth.num_reg_images()
+
+
+def test_misplaced_camera_fails_and_is_named(scene):
+    _, truth, data = scene
+    rec = _copy(truth)
+    bad = sorted(rec.reg_image_ids())[3]
+    R, t = _pose(rec, bad)
+    _set_pose(rec, bad, _rot([0, 1, 0], 25) @ R, t)
+    v = verify_model(rec, data.pairs, data.keypoints)
+    assert not v.passed
+    assert v.failed_image_ids == [bad]
+    assert v.model_supported  # the rest of the model is right: the image is to be re-placed
+    assert data.images[bad].name in v.describe({i: im.name for i, im in data.images.items()})
+
+
+def test_twisted_camera_fails_on_cheirality(scene):
+    """Turned 180° about the baseline with one neighbour: its epipolar geometry still holds,
+    only the points behind it show the error."""
+    _, truth, data = scene
+    rec = _copy(truth)
+    ids = sorted(rec.reg_image_ids())
+    a, b = ids[0], ids[1]
+    Ra, ta = _pose(rec, a)
+    Rb, tb = _pose(rec, b)
+    ca, cb = -Ra.T @ ta, -Rb.T @ tb
+    # rotate camera b by 180° about the baseline (in the world frame) through its own centre
+    Rw = _rot(cb - ca, 180)
+    Rb2 = Rb @ Rw.T
+    _set_pose(rec, b, Rb2, -Rb2 @ cb)
+    v = verify_model(rec, [p for p in data.pairs if {p.image_id1, p.image_id2} == {a, b}],
+                     data.keypoints, VerificationOptions(min_pair_matches=1))
+    (check,) = v.pairs
+    assert check.epipolar_agreement > 0.9   # F is satisfied ...
+    assert check.agreement < 0.1            # ... but the points lie behind a camera
+    assert check.twisted
+    full = verify_model(rec, data.pairs, data.keypoints)
+    assert b in full.failed_image_ids
+
+
+def test_folded_half_fails(scene):
+    """Half of the cameras turned rigidly about the model's centre: each half is consistent on
+    its own, the pairs across the fold disagree, the smaller half fails."""
+    _, truth, data = scene
+    rec = _copy(truth)
+    ids = sorted(rec.reg_image_ids())
+    centres = np.array([rec.image(i).projection_center() for i in ids])
+    c0 = centres.mean(axis=0)
+    fold = ids[:5]
+    Rf = _rot([1, 0, 0], 40)
+    for i in fold:
+        R, t = _pose(rec, i)
+        c = -R.T @ t
+        c_new = Rf @ (c - c0) + c0
+        R_new = R @ Rf.T
+        _set_pose(rec, i, R_new, -R_new @ c_new)
+    v = verify_model(rec, data.pairs, data.keypoints)
+    assert not v.passed
+    assert set(v.failed_image_ids) == set(fold)
+
+
+def test_model_wrong_everywhere_is_not_supported(scene):
+    _, truth, data = scene
+    rec = _copy(truth)
+    rng = np.random.default_rng(0)
+    for i in rec.reg_image_ids():
+        R, t = _pose(rec, i)
+        _set_pose(rec, i, _rot(rng.normal(size=3), 60) @ R, t + rng.normal(size=3))
+    v = verify_model(rec, data.pairs, data.keypoints)
+    assert not v.model_supported
+    assert v.model_agreement < 0.5
+
+
+def test_verified_images_need_linked_triplets():
+    # two triangles sharing an edge, and a third one linked to them by one vertex only
+    edges = [(1, 2), (2, 3), (1, 3), (3, 4), (2, 4), (4, 5), (5, 6), (4, 6)]
+    assert verified_images(edges) == {1, 2, 3, 4}
+    assert verified_images([(1, 2), (2, 3)]) == set()
+
+
+def test_misplaced_image_is_placed_again(scene, tmp_path):
+    db, truth, data = scene
+    rec = reconstruct(db)[0]
+    bad = sorted(rec.reg_image_ids())[5]
+    R, t = _pose(rec, bad)
+    _set_pose(rec, bad, _rot([0, 0, 1], 30) @ R, t)
+    assert compare_to_ground_truth(rec, truth)["rot_max_deg"] > 20
+    copy = write_sanitized_copy(data, tmp_path / "database.db")
+    stage = verify_and_repair(rec, data.pairs, data, np.array(sorted(data.images)), copy,
+                              MetricBAOptions(), MapperOptions())
+    assert not stage.first.passed and stage.first.failed_image_ids == [bad]
+    assert stage.replaced_image_ids == [bad]
+    assert stage.passed
+    acc = compare_to_ground_truth(rec, truth)
+    assert acc["registered"] == 12
+    assert acc["rot_max_deg"] < 1.0
+
+
+def test_failed_model_is_not_written_and_exits_3(scene, tmp_path):
+    db, _, _ = scene
+    before = sha256(db)
+    # a threshold no match can meet: every pair disagrees with the model
+    strict = MapperOptions(verification=VerificationOptions(max_epipolar_error_px=1e-9))
+    with pytest.raises(UnverifiedModelError, match="failed verification"):
+        reconstruct(db, output_path=tmp_path / "a", options=strict)
+    assert not any((tmp_path / "a").iterdir())
+    cmd = [sys.executable, "-m", "gpsfm_colmap", "mapper", "--database_path", str(db),
+           "--output_path", str(tmp_path / "b"), "--verify_max_epipolar_error", "1e-9"]
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 3, r.stderr[-2000:]
+    assert "failed verification" in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "b" / "0").exists()
+    r = subprocess.run(cmd[:-2] + ["--output_path", str(tmp_path / "c"),
+                                   "--verify_max_epipolar_error", "1e-9",
+                                   "--write_unverified", "1"],
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 3, r.stderr[-2000:]
+    assert pycolmap.Reconstruction(str(tmp_path / "c" / "0")).num_reg_images() == 12
+    assert sha256(db) == before
