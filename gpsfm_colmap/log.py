@@ -62,7 +62,7 @@ def progress(
 
 
 class StageTimer:
-    """Collects wall time per named stage: ``with timer("ADMM"): ...``; ``timer.times`` is a dict."""
+    """Wall time per named stage: ``with timer("ADMM"): ...``; ``timer.times`` is a dict."""
 
     def __init__(self) -> None:
         self.times: dict[str, float] = {}

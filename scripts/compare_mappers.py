@@ -26,6 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import pycolmap  # noqa: E402
 
 from gpsfm_colmap.controllers.mapper import reconstruct  # noqa: E402
+from gpsfm_colmap.errors import UnverifiedModelError  # noqa: E402
 from gpsfm_colmap.evaluation import compare_to_ground_truth  # noqa: E402
 from gpsfm_colmap.io.database import copy_database, read_database  # noqa: E402
 
@@ -45,7 +46,11 @@ def run_one(name: str, db: Path, image_path: str, work: Path) -> tuple[float, di
         image_path.mkdir()
     t0 = time.perf_counter()
     if name == "gpsfm-colmap":
-        models = reconstruct(db_copy, output_path=out)
+        try:
+            models = reconstruct(db_copy, output_path=out)
+        except UnverifiedModelError as e:  # the CLI's exit 3: no model written as a success
+            print(f"gpsfm-colmap: {e}", file=sys.stderr)
+            models = {}
     elif name == "incremental":
         models = pycolmap.incremental_mapping(db_copy, image_path, out)
     elif name == "global":

@@ -6,7 +6,6 @@ import sqlite3
 import subprocess
 import sys
 
-
 from conftest import make_synthetic_database, sha256, shared_path
 
 

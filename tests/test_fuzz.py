@@ -171,11 +171,15 @@ def test_fuzz_never_a_traceback(base_db, tmp_path, capsys):
                 signal.alarm(0)
             err = capsys.readouterr().err
             ctx = f"case {case} (seed {seed}): {what}\n{err[-2000:]}"
-            assert code in (0, 2), ctx
+            # 3: a model failed verification (e.g. a damaged camera made it wrong): not written
+            assert code in (0, 2, 3), ctx
             assert "Traceback" not in err and "internal error" not in err, ctx
             assert sha256(db) == sha, ctx
             n_models = _check_models(out)
-            assert (n_models > 0) == (code == 0), ctx
+            if code == 3:
+                assert "failed verification" in err, ctx
+            else:
+                assert (n_models > 0) == (code == 0), ctx
             outcomes[code] += 1
             log.append(f"case {case}: exit {code}, {n_models} model(s): {'; '.join(what)}")
             shutil.rmtree(out, ignore_errors=True)

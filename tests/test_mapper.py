@@ -11,7 +11,7 @@ import pycolmap
 import pytest
 
 from gpsfm_colmap.controllers.demo import make_demo_database
-from gpsfm_colmap.controllers.mapper import reconstruct
+from gpsfm_colmap.controllers.mapper import MapperOptions, reconstruct
 from gpsfm_colmap.errors import UserError
 from gpsfm_colmap.evaluation import compare_to_ground_truth
 from conftest import STRECHA, sha256, shared_path
@@ -52,6 +52,19 @@ def test_same_input_same_model(demo_scene):
         np.testing.assert_allclose(
             a.image(image_id).cam_from_world().matrix(),
             b.image(image_id).cam_from_world().matrix(), atol=1e-9)
+
+
+def test_one_seed_writes_identical_models(demo_scene, tmp_path):
+    """--seed reaches every random choice (pycolmap's RANSAC and triangulator): two runs with
+    one seed write byte-identical models."""
+    db, _ = demo_scene
+    for k in (1, 2):
+        opts = MapperOptions(seed=7, binary=True)
+        reconstruct(db, output_path=tmp_path / f"run{k}", options=opts)
+        assert opts.metric_ba.random_seed == 7
+    for name in ("cameras.bin", "images.bin", "points3D.bin"):
+        assert (tmp_path / "run1" / "0" / name).read_bytes() == \
+            (tmp_path / "run2" / "0" / name).read_bytes()
 
 
 def test_existing_models_are_not_overwritten(demo_scene, tmp_path):

@@ -485,7 +485,7 @@ SIGNAL_CASES = [
     (signal.SIGTERM, "read database ..."),
     (signal.SIGINT, "EFNS fundamental matrices ..."),
     (signal.SIGTERM, "] ba ..."),  # projective bundle adjustment
-    (signal.SIGINT, "metric bundle adjustment ..."),
+    (signal.SIGINT, "metric refinement ..."),
     (signal.SIGTERM, "Summary:"),  # just before the models are written
 ]
 

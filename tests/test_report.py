@@ -16,8 +16,12 @@ pycolmap = pytest.importorskip("pycolmap")
 
 from gpsfm_colmap import report  # noqa: E402
 from gpsfm_colmap.controllers.demo import make_demo_database  # noqa: E402
-from gpsfm_colmap.controllers.mapper import (MapperOptions, UpgradeCandidate,  # noqa: E402
-                                             VerificationStage, run_mapper)
+from gpsfm_colmap.controllers.mapper import (  # noqa: E402
+    MapperOptions,
+    UpgradeCandidate,
+    VerificationStage,
+    run_mapper,
+)
 from gpsfm_colmap.errors import UserError  # noqa: E402
 from gpsfm_colmap.processors.verification import verify_model  # noqa: E402
 
@@ -87,6 +91,11 @@ def _twist(rec) -> tuple[int, int]:
     Rb2 = Rb @ _rot(cb - ca, 180).T
     _set_pose(rec, b, Rb2, -Rb2 @ cb)
     return a, b
+
+
+def _only(monkeypatch, *keys: str) -> None:
+    """Draw only these figures (the others take seconds and the test does not look at them)."""
+    monkeypatch.setattr(report, "FIGURES", [f for f in report.FIGURES if f[0] in keys])
 
 
 def _referenced_images(html_path: Path) -> list[Path]:
@@ -229,7 +238,7 @@ def test_missing_data_is_skipped_with_a_note(demo_db, tmp_path):
     assert "The model was not verified" in _caption(text, "view_graph.png")
 
 
-def test_images_not_placed_is_complete(result, tmp_path):
+def test_images_not_placed_is_complete(result, tmp_path, monkeypatch):
     m = result.models[0]
     rec = m.reconstruction
     by_ba, missing, by_verification = sorted(rec.reg_image_ids())[:3]
@@ -243,6 +252,7 @@ def test_images_not_placed_is_complete(result, tmp_path):
     assert "metric bundle adjustment" in reasons[by_ba]
     assert "no reason recorded" in reasons[missing]
     assert "verified pairs contradict" in reasons[by_verification]
+    _only(monkeypatch, "view_graph")
     text = report.write_report(result, tmp_path / "rep").read_text(encoding="utf-8")
     assert "Images not placed (3)" in text
     assert "removed from the model" in _section(text, "Verification")
@@ -268,6 +278,7 @@ def test_metric_reprojection_errors_match_pycolmap(tmp_path):
 
 
 def test_earlier_report_is_replaced_but_other_files_are_refused(result, tmp_path, monkeypatch):
+    _only(monkeypatch, "efns")
     efns = result.efns
     result.efns = {}
     rep = tmp_path / "rep"
@@ -295,8 +306,9 @@ def test_interrupted_report_leaves_nothing(result, tmp_path, monkeypatch):
     def interrupted(*args, **kwargs):
         raise KeyboardInterrupt
 
+    _only(monkeypatch, "view_graph", "top_down")  # interrupted after one figure is written
     figures = list(report.FIGURES)
-    figures[3] = ("top_down", "t", "top_down.png", interrupted)
+    figures[-1] = ("top_down", "t", "top_down.png", interrupted)
     monkeypatch.setattr(report, "FIGURES", figures)
     with pytest.raises(KeyboardInterrupt):
         report.write_report(result, tmp_path / "rep")
@@ -308,6 +320,7 @@ def test_a_broken_figure_does_not_lose_the_report(result, tmp_path, monkeypatch)
         path.write_bytes(b"half")
         raise ValueError("boom")
 
+    _only(monkeypatch, "admm", "efns")
     figures = list(report.FIGURES)
     figures[0] = ("admm", "ADMM", "admm_convergence.png", broken)
     monkeypatch.setattr(report, "FIGURES", figures)

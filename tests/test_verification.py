@@ -16,8 +16,7 @@ from gpsfm_colmap.errors import UnverifiedModelError
 from gpsfm_colmap.estimators.metric_ba import MetricBAOptions
 from gpsfm_colmap.evaluation import compare_to_ground_truth
 from gpsfm_colmap.io.database import read_database, write_sanitized_copy
-from gpsfm_colmap.processors.verification import (VerificationOptions, verified_images,
-                                                  verify_model)
+from gpsfm_colmap.processors.verification import VerificationOptions, verified_images, verify_model
 from conftest import sha256
 
 

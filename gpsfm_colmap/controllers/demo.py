@@ -12,7 +12,6 @@ import tempfile
 import time
 from pathlib import Path
 
-
 from ..evaluation import compare_to_ground_truth, format_comparison
 from ..log import logger
 

@@ -55,6 +55,11 @@ from ..io.model_writer import prepare_output_path, write_models
 from ..log import StageTimer, logger, progress, quiet_pycolmap
 from ..processors.pair_filter import PairFilterOptions, filter_pairs
 from ..processors.verification import VerificationOptions, VerificationResult, verify_model
+from ..processors.view_graph_cleaning import (
+    ViewGraphCleaningOptions,
+    ViewGraphCleaningResult,
+    clean_view_graph,
+)
 from ..scene.camera import mean_focal_length
 from ..scene.tracks import TrackOptions, Tracks, build_tracks
 from ..scene.view_graph import ViewGraph
@@ -113,6 +118,12 @@ class MapperOptions:
     #: When self-calibration finds no consistent upgrade, also try this many of its other
     #: candidates (each through a metric BA on the core tracks) and keep the best.
     max_upgrade_candidates: int = 8
+    #: Remove verified pairs that the triplets through them cannot explain (wrong but
+    #: self-consistent pairs on repeated structure) before EFNS, tracks and the cover
+    #: (processors.view_graph_cleaning; ``gpsfm-colmap view_graph_check`` runs it alone).
+    clean_view_graph: bool = True
+    view_graph_cleaning: ViewGraphCleaningOptions = field(
+        default_factory=ViewGraphCleaningOptions)
     #: Check every model against the verified pairs it came from (processors.verification);
     #: images no verified triplet supports are placed again by absolute pose or removed.
     verify: bool = True
@@ -234,6 +245,8 @@ _CLI_OPTIONS: list[tuple[str, str, str]] = [
      "place images no triplet reached (or the metric BA removed) by absolute pose"),
     ("register_min_inliers", "register_min_inliers",
      "inliers an absolute pose needs to place an image"),
+    ("clean_view_graph", "clean_view_graph",
+     "remove verified pairs that the triplets through them contradict (repeated structure)"),
     ("verify", "verify",
      "check each model against its verified pairs; re-place or remove images they contradict"),
     ("verify_max_epipolar_error", "verification.max_epipolar_error_px",
@@ -291,6 +304,7 @@ class MapperResult:
     times: dict[str, float]
     data: DatabaseData
     efns: dict = field(default_factory=dict)
+    cleaning: ViewGraphCleaningResult | None = None
 
 
 def _principal_point(cam) -> np.ndarray:
@@ -778,13 +792,17 @@ def _run_mapper(database_path: str | os.PathLike, options: MapperOptions) -> Map
     t_start = time.perf_counter()
     with timer("read database"):                                    # 1. read (read-only)
         data = read_stage(database_path, options)
-    with timer("EFNS fundamental matrices"):                        # 2. EFNS per pair
+    cleaning = None
+    if options.clean_view_graph:
+        with timer("view-graph cleaning"):                          # 2. wrong pairs out
+            data, cleaning = view_graph_cleaning_stage(data, options)
+    with timer("EFNS fundamental matrices"):                        # 3. EFNS per pair
         F, efns_summary = refine_fundamental_matrices(data, options)
         pairs = pairs_for_tracks(data, efns_summary, options)
     if not pairs:
         raise UserError(f"None of the {len(data.pairs)} usable pairs keeps "
                         f"{options.read.min_num_inliers} matches that fit its fundamental matrix.")
-    with timer("tracks and view graph"):                            # 3. tracks, view graph
+    with timer("tracks and view graph"):                            # 4. tracks, view graph
         tracks = build_tracks(data.keypoints, pairs, options.tracks)
         graph = ViewGraph.from_pairs(pairs)
     logger.info("%d tracks (mean length %.2f)", tracks.n_tracks,
@@ -800,7 +818,7 @@ def _run_mapper(database_path: str | os.PathLike, options: MapperOptions) -> Map
         for k, comp in enumerate(progress(components, "components", unit="component")):
             label = f"component {k + 1}/{len(components)}"
             logger.info("%s: %d images", label, comp.size)
-            try:                                                    # 4.-7. per component
+            try:                                                    # 5.-9. per component
                 m = reconstruct_component(data, tracks, graph.subgraph(comp), F, options, timer,
                                           database_copy)
             except Exception as e:  # one component's failure must not cost the others
@@ -819,7 +837,23 @@ def _run_mapper(database_path: str | os.PathLike, options: MapperOptions) -> Map
             models.append(m)
     models.sort(key=lambda m: -m.reconstruction.num_reg_images())
     timer.times["total"] = time.perf_counter() - t_start
-    return MapperResult(models, unplaced, timer.times, data, efns_summary)
+    return MapperResult(models, unplaced, timer.times, data, efns_summary, cleaning)
+
+
+def view_graph_cleaning_stage(data: DatabaseData, options: MapperOptions
+                              ) -> tuple[DatabaseData, ViewGraphCleaningResult]:
+    """The database's pairs without the suspects of processors.view_graph_cleaning."""
+    sizes = {i: (data.cameras[im.camera_id].width, data.cameras[im.camera_id].height)
+             for i, im in data.images.items() if im.camera_id in data.cameras}
+    result = clean_view_graph(data.pairs, data.keypoints, sizes, options.view_graph_cleaning)
+    result.image_names = {i: im.name for i, im in data.images.items()}
+    if result.suspects:
+        logger.info("view-graph cleaning: %d of %d pairs removed (the triplets through them "
+                    "contradict their matches: wrong but self-consistent pairs, e.g. repeated "
+                    "structure)%s", len(result.suspects), result.num_pairs,
+                    f"; {len(result.kept_for_connectivity)} such pairs kept to keep the view "
+                    "graph connected" if result.kept_for_connectivity else "")
+    return dataclasses.replace(data, pairs=list(result.kept)), result
 
 
 def _seed_everything(options: MapperOptions) -> None:

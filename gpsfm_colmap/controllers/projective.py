@@ -19,13 +19,17 @@ from __future__ import annotations
 import dataclasses
 import time
 from dataclasses import dataclass, field
+
 import numpy as np
 
 from ..errors import UserError
 from ..estimators.admm import ADMMOptions, admm_rank6
 from ..estimators.cameras import cameras_from_nview, register_triplets
-from ..estimators.projective_ba import (ProjectiveBAInfo, ProjectiveBAOptions,
-                                                   projective_bundle_adjustment)
+from ..estimators.projective_ba import (
+    ProjectiveBAInfo,
+    ProjectiveBAOptions,
+    projective_bundle_adjustment,
+)
 from ..estimators.triangulation import TriangulationOptions, triangulate_tracks
 from ..log import StageTimer, logger
 from ..processors.triplet_cover import TripletCoverOptions, build_triplet_cover
@@ -43,7 +47,7 @@ class ProjectiveOptions:
     anisotropy_threshold: float = 0.4   # per-axis normalisation when mean var ratio is below it
     # Scale(s) of the projective BA's robust loss (``ba.loss``: Huber by default) in *pixels*,
     # converted to normalised units with the mean image scale (overrides ba.huber_delta; None
-    # keeps ba.huber_delta).  These defaults are the paper's setting.  The authors'
+    # keeps ba.huber_delta).  The paper's setting is one Huber of 0.1 px: the authors'
     # Ceres BA runs on pixel residuals with HuberLoss(0.1): nearly an L1 cost, which is why
     # their *mean* errors sit below a least-squares optimum.  A sequence runs one BA per value,
     # each from the last (a continuation): 0.3 px first converges robustly from the initial

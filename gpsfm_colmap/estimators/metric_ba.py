@@ -408,7 +408,8 @@ def metric_refinement(rec: pycolmap.Reconstruction, options: MetricBAOptions | N
         rinfo["ba"] = bundle_adjust(rec, o, refine_extra_params=extra)
         rinfo["filtered_observations"] = int(
             obs_manager.filter_all_points3D(o.filter_max_reproj_error, o.filter_min_tri_angle))
-        rinfo["filtered_negative_depth"] = int(obs_manager.filter_observations_with_negative_depth())
+        rinfo["filtered_negative_depth"] = int(
+            obs_manager.filter_observations_with_negative_depth())
         bad_frames = obs_manager.filter_frames(0.1, 10.0, 1.0, o.min_num_observations_per_image)
         for frame_id in bad_frames:
             frame = rec.frame(frame_id)

@@ -80,8 +80,9 @@ def register_missing_images(rec, image_ids: np.ndarray, database_path: str | Non
     database's correspondence graph, LO-RANSAC absolute pose, refinement, at least
     ``min_inliers`` inliers and a quarter of the matches), then their observations are
     triangulated.  ``candidates`` (default: every image of ``image_ids`` without a pose) limits
-    which images are tried; the correspondences come from all of ``image_ids``.  ``database_path`` must be a temporary copy (pycolmap opens it read-write).
-    The caller bundle-adjusts afterwards.
+    which images are tried; the correspondences come from all of ``image_ids``.
+    ``database_path`` must be a temporary copy (pycolmap opens it read-write).  The caller
+    bundle-adjusts afterwards.
     """
     import pycolmap
 

@@ -221,8 +221,8 @@ def _linear_adq(Pn: np.ndarray, soft_weight: float, n_reweight: int = 2) -> np.n
 def _plane_from_adq(Q: np.ndarray) -> tuple[np.ndarray, float] | None:
     """Plane at infinity ``p`` and reference focal from a linear ``Q`` in the canonical frame.
 
-    In the canonical frame (``P_0 = [I | 0]``) ``Q = [[ω0, −ω0 p], [−pᵀω0, pᵀω0 p]]``.  ``Q`` is first
-    made rank 3 and PSD: its 3 largest eigenvalues are kept (clamped to positive).
+    In the canonical frame (``P_0 = [I | 0]``) ``Q = [[ω0, −ω0 p], [−pᵀω0, pᵀω0 p]]``.  ``Q`` is
+    first made rank 3 and PSD: its 3 largest eigenvalues are kept (clamped to positive).
     """
     lam, V = np.linalg.eigh(Q)
     lam3 = np.maximum(lam[1:], 1e-9 * max(lam[-1], 1e-300))

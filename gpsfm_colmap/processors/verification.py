@@ -23,9 +23,10 @@ verified triplets are verified; an image outside it (a misplaced or turned camer
 pairs disagree) or a second linked set (a block folded or turned against the rest: the pairs
 across the fold disagree, one accidental agreeing pair does not make two triplets) fails,
 unless its pairs with the verified images mostly agree (a sparse view graph leaves some images
-out of every triplet; they join the verified set one by one).  A model fails when under ``min_model_agreement`` of all the matches between its images agree (a
-model wrong everywhere has no majority to measure against) or when the verified images are
-fewer than ``min_verified_fraction`` of its images.
+out of every triplet; they join the verified set one by one).  A model fails when under
+``min_model_agreement`` of all the matches between its images agree (a model wrong everywhere
+has no majority to measure against) or when the verified images are fewer than
+``min_verified_fraction`` of its images.
 """
 
 from __future__ import annotations
