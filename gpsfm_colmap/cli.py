@@ -23,6 +23,7 @@ import traceback
 import warnings
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from .errors import Interrupted, UnverifiedModelError, UserError
 from .log import logger
@@ -122,6 +123,104 @@ def _histogram_line(lengths) -> str:
     return " ".join(parts)
 
 
+# --------------------------------------------------------------------------------------------
+# The mapper's command-line options: flag -> MapperOptions field (a dotted path), help text.
+
+
+def add_mapper_arguments(parser: argparse.ArgumentParser) -> None:
+    """One flag per entry of ``_CLI_OPTIONS``, its default from ``MapperOptions()``."""
+    from .controllers.mapper import MapperOptions
+
+    default = MapperOptions()
+    for flag, path, help_text in _CLI_OPTIONS:
+        value = _get(default, path)
+        if isinstance(value, bool):
+            # COLMAP's form `--flag 1` / `--flag 0`; a bare `--flag` means 1
+            parser.add_argument(f"--{flag}", type=_parse_bool, default=int(value),
+                                nargs="?", const=1, metavar="{0,1}", help=help_text)
+        else:
+            parser.add_argument(f"--{flag}", type=type(value), default=value, help=help_text)
+    parser.add_argument("--report_path", default=None,
+                        help="write a diagnostics report (report.html with figures) here")
+
+
+def mapper_options_from_args(args: argparse.Namespace):
+    """The ``MapperOptions`` the parsed flags ask for (validated)."""
+    from .controllers.mapper import MapperOptions
+
+    opts = MapperOptions()
+    for flag, path, _ in _CLI_OPTIONS:
+        if hasattr(args, flag):
+            value = getattr(args, flag)
+            _set(opts, path, bool(value) if isinstance(_get(opts, path), bool) else value)
+    opts.validate()
+    return opts
+
+
+def _parse_bool(s: str) -> bool:
+    v = s.strip().lower()
+    if v in ("1", "true", "yes", "on"):
+        return True
+    if v in ("0", "false", "no", "off"):
+        return False
+    raise argparse.ArgumentTypeError(f"expected 0 or 1, got {s!r}")
+
+
+def _get(obj: Any, path: str) -> Any:
+    for part in path.split("."):
+        obj = getattr(obj, part)
+    return obj
+
+
+def _set(obj: Any, path: str, value: Any) -> None:
+    *head, last = path.split(".")
+    for part in head:
+        obj = getattr(obj, part)
+    setattr(obj, last, value)
+
+
+_CLI_OPTIONS: list[tuple[str, str, str]] = [
+    ("min_num_inliers", "read.min_num_inliers", "pairs with fewer inlier matches are not used"),
+    ("use_efns", "use_efns", "re-estimate each pair's F by maximum likelihood (EFNS)"),
+    ("efns_outlier_sigmas", "efns.outlier_sigmas",
+     "EFNS drops matches farther than this many robust sigmas from its F (0: keeps all)"),
+    ("min_model_size", "min_model_size", "smallest component (images) to reconstruct"),
+    ("min_centre_spread", "min_centre_spread",
+     "drop models whose camera centres are collinear (spread below this) unless a focal prior "
+     "fixes the metric upgrade"),
+    ("core_tracks_per_image", "core_tracks_per_image",
+     "the projective stage uses each image's this many longest tracks (0: all)"),
+    ("min_collinearity", "projective.cover.min_collinearity",
+     "triplets with a smaller collinearity score l_k are not used (the paper's delta1)"),
+    ("admm_max_iterations", "projective.admm.max_iterations", "most ADMM iterations"),
+    ("refine_focal_length", "metric_ba.refine_focal_length", "metric BA refines focal lengths"),
+    ("refine_principal_point", "metric_ba.refine_principal_point",
+     "metric BA refines principal points"),
+    ("refine_extra_params", "metric_ba.refine_extra_params",
+     "metric BA refines the distortion parameters of the database's camera model"),
+    ("filter_max_reproj_error", "metric_ba.filter_max_reproj_error",
+     "observations with a larger reprojection error (px) are removed"),
+    ("filter_min_tri_angle", "metric_ba.filter_min_tri_angle",
+     "points with a smaller triangulation angle (degrees) are removed"),
+    ("register_images", "register_images",
+     "place images no triplet reached (or the metric BA removed) by absolute pose"),
+    ("register_min_inliers", "register_min_inliers",
+     "inliers an absolute pose needs to place an image"),
+    ("clean_view_graph", "clean_view_graph",
+     "remove verified pairs that the triplets through them contradict (repeated structure)"),
+    ("verify", "verify",
+     "check each model against its verified pairs; re-place or remove images they contradict"),
+    ("verify_max_epipolar_error", "verification.max_epipolar_error_px",
+     "in verification, a match agrees with the model within this epipolar distance (px)"),
+    ("write_unverified", "write_unverified",
+     "also write models that fail verification (the exit status is non-zero either way)"),
+    ("overwrite", "overwrite", "replace models already in the output folder"),
+    ("write_projective", "write_projective", "also write projective_cameras.txt per model"),
+    ("binary", "binary", "write binary (1) or text (0) models"),
+    ("seed", "seed", "random seed"),
+]
+
+
 def cmd_inspect(args: argparse.Namespace) -> int:
     from .io.database import check_lock_timeout, read_database
     from .processors.pair_filter import filter_pairs
@@ -206,10 +305,10 @@ def _remove_if_empty(folder: Path) -> None:
 
 
 def cmd_mapper(args: argparse.Namespace) -> int:
-    from .controllers.mapper import MapperOptions, reconstruct
+    from .controllers.mapper import reconstruct
     from .io.database import check_lock_timeout
 
-    options = MapperOptions.from_args(args)
+    options = mapper_options_from_args(args)
     timeout = check_lock_timeout(args.database_lock_timeout)
     options.read.lock_timeout_s = timeout
     out = Path(args.output_path)
@@ -278,12 +377,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--output_path", required=True,
                    help="folder for the models: OUT/0, OUT/1, ... (created if missing)")
     _add_lock_timeout(p)
-    try:
-        from .controllers.mapper import MapperOptions
-
-        MapperOptions.add_arguments(p)
-    except ImportError:  # the pipeline module is not in this build yet
-        pass
+    add_mapper_arguments(p)
     _add_common(p)
     p.set_defaults(func=cmd_mapper)
 

@@ -42,6 +42,7 @@ import numpy as np
 from .errors import UserError
 from .io.model_writer import folder_mode, publish_folder
 from .log import logger
+from .scene.camera import mean_focal_length
 
 if TYPE_CHECKING:  # the report is imported lazily by the mapper; no import cycle at run time
     from .controllers.mapper import MapperResult, ModelResult, VerificationStage
@@ -153,13 +154,6 @@ def _verification_status(m: ModelResult) -> str:
     return "verified" if m.verified else "FAILED"
 
 
-def _focal_length(cam: Any) -> float:
-    try:
-        return float(cam.mean_focal_length())
-    except Exception:  # older pycolmap: average the focal parameters
-        return float(np.mean([cam.params[i] for i in cam.focal_length_idxs()]))
-
-
 def _cam_from_world(image: Any) -> Any:
     cfw = image.cam_from_world
     return cfw() if callable(cfw) else cfw
@@ -176,7 +170,7 @@ def model_statistics(rec: Any, n_images_total: int) -> dict[str, Any]:
         "mean_track_length": float(rec.compute_mean_track_length()) if n_points else float("nan"),
         "mean_reprojection_error": (float(rec.compute_mean_reprojection_error()) if n_points
                                     else float("nan")),
-        "focal_lengths": sorted(_focal_length(c) for c in rec.cameras.values()),
+        "focal_lengths": sorted(mean_focal_length(c) for c in rec.cameras.values()),
     }
 
 
@@ -970,3 +964,43 @@ def write_report(result: MapperResult, report_dir: str | os.PathLike) -> Path:
     logger.info("wrote the report (%d of %d figures): %s", drawn, len(entries),
                 final / REPORT_NAME)
     return final / REPORT_NAME
+
+
+def log_summary(result: MapperResult, write_unverified: bool = False) -> None:
+    """COLMAP-style summary: per model, per stage, and the images that were not placed."""
+    n_images = len(result.data.images)
+    names = {i: im.name for i, im in result.data.images.items()}
+    lines = ["Summary:"]
+    k = 0
+    for m in result.models:
+        rec = m.reconstruction
+        focals = sorted({round(mean_focal_length(c), 1) for c in rec.cameras.values()})
+        if m.verified or write_unverified:
+            label = f"model {k}"
+            k += 1
+        else:
+            label = "model (not written)"
+        if m.verification is not None:
+            v = m.verification.final
+            status = (f"verified ({100 * v.model_agreement:.0f} % of the matches between its "
+                      "images agree with it)" if m.verified else
+                      f"FAILED verification: {v.describe(names, max_items=3)}")
+        else:
+            status = "not verified (--verify 0)"
+        lines.append(
+            f"  {label}: {rec.num_reg_images()}/{n_images} images, "
+            f"{rec.num_points3D()} points, {rec.compute_num_observations()} observations, "
+            f"mean track length {rec.compute_mean_track_length():.2f}, "
+            f"mean reprojection error {rec.compute_mean_reprojection_error():.3f} px, "
+            f"focal length(s) {', '.join(f'{f:g}' for f in focals)} px; {status}"
+        )
+    if not result.models:
+        lines.append("  no model")
+    lines.append("  time per stage: " + ", ".join(
+        f"{k} {v:.2f} s" for k, v in result.times.items()))
+    if result.unplaced:
+        lines.append(f"  images not placed: {len(result.unplaced)}")
+        for image_id, why in sorted(result.unplaced.items())[:50]:
+            lines.append(f"    {result.data.images[image_id].name}: {why}")
+    for line in lines:
+        logger.info(line)

@@ -15,7 +15,6 @@ Reads top to bottom like the guide's diagram::
 
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import logging
 import os
@@ -51,7 +50,7 @@ from ..io.database import (
     read_database,
     write_sanitized_copy,
 )
-from ..io.model_writer import prepare_output_path, write_models
+from ..io.model_writer import colour_points, prepare_output_path, write_models
 from ..log import StageTimer, logger, progress, quiet_pycolmap
 from ..processors.pair_filter import PairFilterOptions, filter_pairs
 from ..processors.verification import VerificationOptions, VerificationResult, verify_model
@@ -61,7 +60,7 @@ from ..processors.view_graph_cleaning import (
     clean_view_graph,
 )
 from ..scene.camera import mean_focal_length
-from ..scene.tracks import TrackOptions, Tracks, build_tracks
+from ..scene.tracks import TrackOptions, Tracks, build_tracks, longest_tracks_per_view
 from ..scene.view_graph import ViewGraph
 from .projective import ProjectiveOptions, projective_reconstruction
 
@@ -146,31 +145,6 @@ class MapperOptions:
     #: Seed of every random choice (the same database and options give the same model).
     seed: int = 0
 
-    # -- command line: the flags are listed in _CLI_OPTIONS below -----------------------------
-    @classmethod
-    def add_arguments(cls, parser: argparse.ArgumentParser) -> None:
-        default = cls()
-        for flag, path, help_text in _CLI_OPTIONS:
-            value = _get(default, path)
-            if isinstance(value, bool):
-                # COLMAP's form `--flag 1` / `--flag 0`; a bare `--flag` means 1
-                parser.add_argument(f"--{flag}", type=_parse_bool, default=int(value),
-                                    nargs="?", const=1, metavar="{0,1}", help=help_text)
-            else:
-                parser.add_argument(f"--{flag}", type=type(value), default=value, help=help_text)
-        parser.add_argument("--report_path", default=None,
-                            help="write a diagnostics report (report.html with figures) here")
-
-    @classmethod
-    def from_args(cls, args: argparse.Namespace) -> "MapperOptions":
-        opts = cls()
-        for flag, path, _ in _CLI_OPTIONS:
-            if hasattr(args, flag):
-                value = getattr(args, flag)
-                _set(opts, path, bool(value) if isinstance(_get(opts, path), bool) else value)
-        opts.validate()
-        return opts
-
     def validate(self) -> None:
         checks = [
             (self.read.min_num_inliers >= 7, "min_num_inliers must be at least 7"),
@@ -194,70 +168,6 @@ class MapperOptions:
             if not ok:
                 raise UserError(f"Invalid option: {message}.")
         check_lock_timeout(self.read.lock_timeout_s)
-
-
-def _parse_bool(s: str) -> bool:
-    v = s.strip().lower()
-    if v in ("1", "true", "yes", "on"):
-        return True
-    if v in ("0", "false", "no", "off"):
-        return False
-    raise argparse.ArgumentTypeError(f"expected 0 or 1, got {s!r}")
-
-
-def _get(obj: Any, path: str) -> Any:
-    for part in path.split("."):
-        obj = getattr(obj, part)
-    return obj
-
-
-def _set(obj: Any, path: str, value: Any) -> None:
-    *head, last = path.split(".")
-    for part in head:
-        obj = getattr(obj, part)
-    setattr(obj, last, value)
-
-
-_CLI_OPTIONS: list[tuple[str, str, str]] = [
-    ("min_num_inliers", "read.min_num_inliers", "pairs with fewer inlier matches are not used"),
-    ("use_efns", "use_efns", "re-estimate each pair's F by maximum likelihood (EFNS)"),
-    ("efns_outlier_sigmas", "efns.outlier_sigmas",
-     "EFNS drops matches farther than this many robust sigmas from its F (0: keeps all)"),
-    ("min_model_size", "min_model_size", "smallest component (images) to reconstruct"),
-    ("min_centre_spread", "min_centre_spread",
-     "drop models whose camera centres are collinear (spread below this) unless a focal prior "
-     "fixes the metric upgrade"),
-    ("core_tracks_per_image", "core_tracks_per_image",
-     "the projective stage uses each image's this many longest tracks (0: all)"),
-    ("min_collinearity", "projective.cover.min_collinearity",
-     "triplets with a smaller collinearity score l_k are not used (the paper's delta1)"),
-    ("admm_max_iterations", "projective.admm.max_iterations", "most ADMM iterations"),
-    ("refine_focal_length", "metric_ba.refine_focal_length", "metric BA refines focal lengths"),
-    ("refine_principal_point", "metric_ba.refine_principal_point",
-     "metric BA refines principal points"),
-    ("refine_extra_params", "metric_ba.refine_extra_params",
-     "metric BA refines the distortion parameters of the database's camera model"),
-    ("filter_max_reproj_error", "metric_ba.filter_max_reproj_error",
-     "observations with a larger reprojection error (px) are removed"),
-    ("filter_min_tri_angle", "metric_ba.filter_min_tri_angle",
-     "points with a smaller triangulation angle (degrees) are removed"),
-    ("register_images", "register_images",
-     "place images no triplet reached (or the metric BA removed) by absolute pose"),
-    ("register_min_inliers", "register_min_inliers",
-     "inliers an absolute pose needs to place an image"),
-    ("clean_view_graph", "clean_view_graph",
-     "remove verified pairs that the triplets through them contradict (repeated structure)"),
-    ("verify", "verify",
-     "check each model against its verified pairs; re-place or remove images they contradict"),
-    ("verify_max_epipolar_error", "verification.max_epipolar_error_px",
-     "in verification, a match agrees with the model within this epipolar distance (px)"),
-    ("write_unverified", "write_unverified",
-     "also write models that fail verification (the exit status is non-zero either way)"),
-    ("overwrite", "overwrite", "replace models already in the output folder"),
-    ("write_projective", "write_projective", "also write projective_cameras.txt per model"),
-    ("binary", "binary", "write binary (1) or text (0) models"),
-    ("seed", "seed", "random seed"),
-]
 
 
 # --------------------------------------------------------------------------------------------
@@ -384,25 +294,6 @@ def pairs_for_tracks(data: DatabaseData, summary: dict, options: MapperOptions) 
     return out
 
 
-def select_core_tracks(obs_view: np.ndarray, obs_track: np.ndarray, n_tracks: int,
-                       per_view: int) -> np.ndarray:
-    """(n_tracks,) bool: the union over images of each image's ``per_view`` longest tracks.
-
-    The cameras are over-determined by a few hundred well-spread tracks per image; the projective
-    core (ADMM needs none, its BA is the costly part) runs on these, and every track is
-    triangulated from the metric cameras afterwards.  ``per_view <= 0`` selects all.
-    """
-    if per_view <= 0:
-        return np.ones(n_tracks, bool)
-    length = np.bincount(obs_track, minlength=n_tracks)
-    order = np.lexsort((-length[obs_track], obs_view))  # by image, longest track first
-    v, t = obs_view[order], obs_track[order]
-    rank = np.arange(v.size) - np.searchsorted(v, v, side="left")
-    sel = np.zeros(n_tracks, bool)
-    sel[t[rank < per_view]] = True
-    return sel
-
-
 def centre_spread(rec: Any) -> float:
     """σ2/σ1 of the registered images' centred camera centres: 0 when they lie on one line."""
     C = np.array([rec.image(i).projection_center() for i in rec.reg_image_ids()], np.float64)
@@ -491,8 +382,8 @@ def component_problem(data: DatabaseData, tracks: Tracks, graph: ViewGraph,
     cams = [data.cameras[data.images[int(i)].camera_id] for i in image_ids]
     sizes = np.array([[c.width, c.height] for c in cams], dtype=np.float64)
     # The projective core on a subset of the tracks (its BA is the costly part).
-    core = select_core_tracks(obs_view, sub.obs_track, sub.n_tracks,
-                              options.core_tracks_per_image)
+    core = longest_tracks_per_view(obs_view, sub.obs_track, sub.n_tracks,
+                                   options.core_tracks_per_image)
     return ComponentProblem(image_ids, F_hat, weights, sub, obs_view, sizes, cams, core)
 
 
@@ -961,6 +852,8 @@ def reconstruct(
         rec.normalize()  # (the projective cameras are in their own frame: left as they are)
     if image_path is not None and Path(image_path).is_dir():
         colour_points(recs, Path(image_path))
+    from ..report import log_summary
+
     log_summary(result, options.write_unverified)
     if out is not None:
         if not recs and not failed:
@@ -999,63 +892,3 @@ def _unverified_message(result: MapperResult, failed: list[ModelResult],
         parts.append(f"a model of {n} images failed verification and was {fate}: "
                      f"{m.verification.final.describe(names, max_items=3)}")
     return "; ".join(parts) + "."
-
-
-def colour_points(recs: list, image_path: Path) -> None:
-    """Colour the points from the images found under ``image_path`` (cosmetic: a missing
-    image, or a folder without the images, gives one warning, never a lost model)."""
-    names = {rec.image(i).name for rec in recs for i in rec.reg_image_ids()}
-    found = {n for n in names if (image_path / n).is_file()}
-    if len(found) < len(names):
-        logger.warning("%d of %d images not found under %s%s", len(names) - len(found),
-                       len(names), image_path,
-                       "; the points are not coloured" if not found else
-                       "; their points keep the default colour")
-    if not found:
-        return
-    with quiet_pycolmap():   # COLMAP logs one line per unreadable image itself
-        for rec in recs:
-            try:
-                rec.extract_colors_for_all_images(str(image_path))
-            except Exception as e:  # colours are cosmetic; never lose a model for them
-                logger.warning("could not colour the points from %s: %s", image_path, e)
-
-
-def log_summary(result: MapperResult, write_unverified: bool = False) -> None:
-    """COLMAP-style summary: per model, per stage, and the images that were not placed."""
-    n_images = len(result.data.images)
-    names = {i: im.name for i, im in result.data.images.items()}
-    lines = ["Summary:"]
-    k = 0
-    for m in result.models:
-        rec = m.reconstruction
-        focals = sorted({round(mean_focal_length(c), 1) for c in rec.cameras.values()})
-        if m.verified or write_unverified:
-            label = f"model {k}"
-            k += 1
-        else:
-            label = "model (not written)"
-        if m.verification is not None:
-            v = m.verification.final
-            status = (f"verified ({100 * v.model_agreement:.0f} % of the matches between its "
-                      "images agree with it)" if m.verified else
-                      f"FAILED verification: {v.describe(names, max_items=3)}")
-        else:
-            status = "not verified (--verify 0)"
-        lines.append(
-            f"  {label}: {rec.num_reg_images()}/{n_images} images, "
-            f"{rec.num_points3D()} points, {rec.compute_num_observations()} observations, "
-            f"mean track length {rec.compute_mean_track_length():.2f}, "
-            f"mean reprojection error {rec.compute_mean_reprojection_error():.3f} px, "
-            f"focal length(s) {', '.join(f'{f:g}' for f in focals)} px; {status}"
-        )
-    if not result.models:
-        lines.append("  no model")
-    lines.append("  time per stage: " + ", ".join(
-        f"{k} {v:.2f} s" for k, v in result.times.items()))
-    if result.unplaced:
-        lines.append(f"  images not placed: {len(result.unplaced)}")
-        for image_id, why in sorted(result.unplaced.items())[:50]:
-            lines.append(f"    {result.data.images[image_id].name}: {why}")
-    for line in lines:
-        logger.info(line)

@@ -34,6 +34,7 @@ from ..estimators.triangulation import TriangulationOptions, triangulate_tracks
 from ..log import StageTimer, logger
 from ..processors.triplet_cover import TripletCoverOptions, build_triplet_cover
 from ..scene.nview import NViewMatrix
+from ..scene.tracks import longest_tracks_per_view
 
 
 @dataclass
@@ -155,20 +156,6 @@ def normalization_transforms(obs_view: np.ndarray, obs_xy: np.ndarray, n_views: 
     return N
 
 
-def _long_tracks(obs_view: np.ndarray, obs_track: np.ndarray, use: np.ndarray, n_tracks: int,
-                 per_view: int) -> np.ndarray:
-    """(n_tracks,) bool: the union over views of each view's ``per_view`` longest tracks."""
-    length = np.bincount(obs_track[use], minlength=n_tracks)
-    v, t = obs_view[use], obs_track[use]
-    order = np.lexsort((-length[t], v))              # by view, longest track first
-    v, t = v[order], t[order]
-    start = np.searchsorted(v, v, side="left")
-    rank = np.arange(len(v)) - start
-    sel = np.zeros(n_tracks, bool)
-    sel[t[rank < per_view]] = True
-    return sel
-
-
 def _check_inputs(F_hat: dict, obs_view: np.ndarray, obs_track: np.ndarray, obs_xy: np.ndarray,
                   n_views: int, image_sizes: np.ndarray | None) -> None:
     if n_views < 3:
@@ -186,6 +173,208 @@ def _check_inputs(F_hat: dict, obs_view: np.ndarray, obs_track: np.ndarray, obs_
         raise UserError(f"image_sizes must have shape ({n_views}, 2)")
     if not F_hat:
         raise UserError("no fundamental matrices given")
+
+
+def _normalize(F_hat: dict, weights: dict, obs_view: np.ndarray, obs_xy: np.ndarray,
+               n_views: int, image_sizes: np.ndarray | None, opt: ProjectiveOptions):
+    """Step 1: the normalisations N_i and the blocks F̂ⁿ_ij = N_i⁻ᵀ F̂_ij N_j⁻¹.
+
+    Returns ``(F_px, F_n, w, N, centres, xy_n)``: the measured and normalised n-view matrices
+    (non-finite and zero blocks dropped), ``w`` (n_pairs,) the weights of ``F_px.pairs``,
+    ``N`` (n_views, 3, 3), ``centres`` (n_views, 2) image centres in pixels (the mean of the
+    observations without ``image_sizes``), ``xy_n`` (n_obs, 2) the observations x_n = N_i x.
+    """
+    good = {k: v for k, v in F_hat.items()
+            if np.all(np.isfinite(v)) and np.abs(np.asarray(v)).max() > 0}
+    if not good:
+        raise UserError("every given fundamental matrix is zero or non-finite")
+    F_px = NViewMatrix.from_dict(good, n_views)
+    w = np.array([float(weights.get((int(i), int(j)), weights.get((int(j), int(i)), 1.0)))
+                  for i, j in F_px.pairs])
+    N = normalization_transforms(obs_view, obs_xy, n_views, image_sizes,
+                                 opt.anisotropy_threshold)
+    F_n = F_px.normalized(N)
+    if image_sizes is not None:
+        centres = np.asarray(image_sizes, float) / 2
+    else:
+        cnt = np.maximum(np.bincount(obs_view, minlength=n_views), 1)
+        centres = np.stack([np.bincount(obs_view, obs_xy[:, 0], n_views) / cnt,
+                            np.bincount(obs_view, obs_xy[:, 1], n_views) / cnt], 1)
+    # Normalised observations x_n = N_i x (affine).
+    Nv = N[obs_view]
+    xy_n = np.einsum("kij,kj->ki", Nv[:, :2, :2], obs_xy) + Nv[:, :2, 2]
+    return F_px, F_n, w, N, centres, xy_n
+
+
+def _unplaced_by_cover(cover, n_views: int) -> dict[int, str]:
+    """View → reason for the views the triplet cover left out (its own reasons, else "no valid
+    triplet reaches it")."""
+    unplaced = dict(cover.unplaced)
+    for v in range(n_views):
+        if v not in unplaced and not cover.covered[v]:
+            unplaced[v] = "no valid triplet reaches it"
+    return unplaced
+
+
+def _admm_cameras(F_n: NViewMatrix, cover, n_views: int, opt: ProjectiveOptions,
+                  timer: StageTimer):
+    """Steps 3–4: ADMM on the triplets' n-view matrix, cameras per triplet (Corollary 1) and
+    one projective frame.
+
+    Returns ``(P_n (n_views, 3, 4) normalised cameras, NaN where not placed, admm history,
+    sigma (m,) final σ7/σ6 per triplet, ADMM iterations)``.
+    """
+    triplets = cover.triplets
+    m = len(triplets)
+    P_n = np.full((n_views, 3, 4), np.nan)
+    hist: dict[str, list[float]] = {"iteration": [], "primal": [], "dual": [],
+                                    "sigma_iteration": [], "sigma_ratio": []}
+    sig = np.zeros(m)
+    admm_iters = 0
+    if m:
+        with timer("admm"):
+            all_edges = F_n.triplet_edges(triplets)                    # (m, 3) into F_n
+            used, local = np.unique(all_edges, return_inverse=True)
+            res = admm_rank6(F_n.blocks[used], local.reshape(m, 3), opt.admm)
+            hist, sig, admm_iters = res.history, res.sigma_ratio, res.iterations
+        with timer("cameras"):
+            P_trip, ok_trip = cameras_from_nview(res.T)                # (m, 3, 3, 4)
+            P_n, placed = register_triplets(triplets, P_trip, cover.adjacency, cover.score,
+                                            n_views, valid=ok_trip)
+            for t in np.flatnonzero(~ok_trip):
+                logger.warning("triplet %s has no valid cameras (inertia / singular V_i)",
+                               triplets[t].tolist())
+    return P_n, hist, sig, admm_iters
+
+
+def _ba_frame(N_reg: np.ndarray, P_reg: np.ndarray, oxy: np.ndarray, ov: np.ndarray,
+              scale: float, shared_scale: bool):
+    """The BA frame: one scale ``S`` for all images.
+
+    With the per-image N_i a normalised residual is s_i × the pixel one, so the robust cost
+    would weigh image i by s_i (images with spread-out points less).  Rescaling each image
+    about its own centre to one shared scale S, x_b = M_i x_n with M_i = diag(S/s_i, S/s_i, 1),
+    makes it the pixel cost × S.  ``N_reg`` (n_reg, 3, 3), ``P_reg`` (n_reg, 3, 4), ``oxy``
+    (k, 2) normalised observations of views ``ov`` (k,).  Returns ``(M (n_reg, 3, 3) or None
+    when not ``shared_scale``, P_b (n_reg, 3, 4), oxy_b (k, 2))``.
+    """
+    if shared_scale:
+        S = scale
+        M = np.tile(np.eye(3), (len(N_reg), 1, 1))
+        M[:, 0, 0] = S / N_reg[:, 0, 0]
+        M[:, 1, 1] = S / N_reg[:, 1, 1]
+        return M, M @ P_reg, oxy * M[ov][:, [0, 1], [0, 1]]
+    return None, P_reg, oxy
+
+
+def _stage_options(k: int, n_stages: int, delta: float, mask: np.ndarray, ov, ot,
+                   track_ok: np.ndarray, n_tracks: int, opt: ProjectiveOptions):
+    """BA stage ``k`` of the continuation: its options (Huber δ = ``delta``) and observation
+    mask (k,): a stage before the last (a warm-up) has a looser function tolerance and only
+    the longest tracks of each view, unless those keep 70 % of the tracks."""
+    ba_opt = dataclasses.replace(opt.ba, huber_delta=float(delta))
+    stage_mask = mask
+    warmup = k < n_stages - 1
+    if warmup and opt.ba_warmup_tolerance is not None:
+        ba_opt = dataclasses.replace(
+            ba_opt, function_tolerance=max(opt.ba_warmup_tolerance,
+                                           ba_opt.function_tolerance))
+    if warmup and opt.ba_warmup_tracks_per_view:
+        sel = longest_tracks_per_view(
+            ov, ot, n_tracks, opt.ba_warmup_tracks_per_view, use=mask)
+        if sel.sum() < 0.7 * track_ok.sum():   # else not worth a subset
+            stage_mask = mask & sel[ot]
+    return ba_opt, stage_mask
+
+
+def _ba_continuation(P_b, X_ba, ov, ot, oxy_b, mask, track_ok, n_tracks: int, deltas,
+                     scale: float, opt: ProjectiveOptions):
+    """Projective BA, one stage per robust-loss scale in ``deltas``, each from the last.
+
+    ``P_b`` (n_reg, 3, 4), ``X_ba`` (n_tracks, 4), observations ``ov``, ``ot`` (k,), ``oxy_b``
+    (k, 2) in the BA frame, ``mask`` (k,) those of triangulated tracks.  A warm-up stage on a
+    subset re-triangulates the other tracks from its cameras.  Returns ``(P_b, X_ba, the last
+    stage's ProjectiveBAInfo, ba_stages)``.
+    """
+    ba_info = None
+    ba_stages: list[dict[str, float]] = []
+    for k, delta in enumerate(deltas):   # a continuation when several are given
+        ba_opt, stage_mask = _stage_options(k, len(deltas), delta, mask, ov, ot, track_ok,
+                                            n_tracks, opt)
+        P_b, X_ba, info = projective_bundle_adjustment(
+            P_b, X_ba, ov, ot, oxy_b, ba_opt, obs_mask=stage_mask)
+        if stage_mask is not mask:   # the other tracks from the new cameras
+            X_all, _ = triangulate_tracks(P_b, ov, ot, oxy_b, n_tracks,
+                                          opt.triangulation, obs_mask=mask)
+            sub = np.zeros(n_tracks, bool)
+            sub[ot[stage_mask]] = True
+            X_ba = np.where(sub[:, None], X_ba, X_all)
+        logger.info("BA stage %d (%s %.3g px): %d iterations, cost %.4g -> %.4g, "
+                    "%.2f s", k + 1, ba_opt.loss, delta / scale, info.iterations,
+                    info.initial_cost, info.final_cost, info.seconds)
+        ba_stages.append(dict(loss_scale_px=float(delta / scale),
+                              n_observations=int(stage_mask.sum()),
+                              iterations=int(info.iterations),
+                              initial_cost=float(info.initial_cost),
+                              final_cost=float(info.final_cost),
+                              seconds=float(info.seconds)))
+        ba_info = info
+        X_ba = np.where(np.isfinite(X_ba), X_ba, 0.0)
+    return P_b, X_ba, ba_info, ba_stages
+
+
+def _triangulate_refine(P_n, registered, N, obs_view, obs_track, xy_n, n_tracks: int,
+                        n_obs: int, opt: ProjectiveOptions, timer: StageTimer):
+    """Step 5: linear triangulation, then projective BA, of the registered views.
+
+    ``P_n`` (n_views, 3, 4) normalised cameras, refined in place; ``N`` (n_views, 3, 3);
+    ``xy_n`` (n_obs, 2) normalised observations.  Returns ``(X (n_tracks, 4), track_ok
+    (n_tracks,), resid_px (n_obs,) reprojection errors in pixels, the last BA stage's info or
+    None, ba_stages)``.
+    """
+    X = np.full((n_tracks, 4), np.nan)
+    track_ok = np.zeros(n_tracks, bool)
+    resid_px = np.full(n_obs, np.nan)
+    ba_info = None
+    ba_stages: list[dict[str, float]] = []
+    if not (registered.sum() >= 3 and n_tracks):
+        return X, track_ok, resid_px, ba_info, ba_stages
+    reg_idx = np.flatnonzero(registered)
+    remap = np.full(len(registered), -1, np.int64)
+    remap[reg_idx] = np.arange(len(reg_idx))
+    use = registered[obs_view]
+    ov, ot, oxy = remap[obs_view[use]], obs_track[use], xy_n[use]
+    P_reg = P_n[reg_idx]
+    with timer("triangulation"):
+        X, track_ok = triangulate_tracks(P_reg, ov, ot, oxy, n_tracks, opt.triangulation)
+    mask = track_ok[ot]
+    if opt.run_ba and mask.any():
+        scale = float(np.exp(np.log(np.abs(N[reg_idx, 0, 0] * N[reg_idx, 1, 1])).mean() / 2))
+        deltas = ([opt.ba.huber_delta] if opt.loss_scale_px is None else
+                  [h * scale for h in np.atleast_1d(opt.loss_scale_px)])
+        X_ba = np.where(track_ok[:, None], X, 0.0)
+        M, P_b, oxy_b = _ba_frame(N[reg_idx], P_reg, oxy, ov, scale, opt.ba_shared_scale)
+        with timer("ba"):
+            P_b, X_ba, ba_info, ba_stages = _ba_continuation(
+                P_b, X_ba, ov, ot, oxy_b, mask, track_ok, n_tracks, deltas, scale, opt)
+            X = np.where(track_ok[:, None], X_ba, np.nan)
+        r = np.asarray(ba_info.residuals)
+        if M is not None:   # back to the per-image normalised frame
+            P_reg = np.linalg.inv(M) @ P_b
+            r = r / M[ov][:, [0, 1], [0, 1]]
+        else:
+            P_reg = P_b
+    else:
+        proj = np.einsum("kij,kj->ki", P_reg[ov], np.nan_to_num(X[ot]))
+        r = proj[:, :2] / proj[:, 2:3] - oxy
+    # Residuals to pixels: the linear part of N_i⁻¹.
+    Ninv = np.linalg.inv(N)
+    rv = np.einsum("kij,kj->ki", Ninv[obs_view[use], :2, :2], r)
+    e = np.linalg.norm(rv, axis=1)
+    e[~mask] = np.nan
+    resid_px[np.flatnonzero(use)] = e
+    P_n[reg_idx] = P_reg
+    return X, track_ok, resid_px, ba_info, ba_stages
 
 
 def projective_reconstruction(F_hat: dict[tuple[int, int], np.ndarray],
@@ -215,149 +404,28 @@ def projective_reconstruction(F_hat: dict[tuple[int, int], np.ndarray],
     n_obs = len(obs_view)
 
     with timer("normalize"):
-        good = {k: v for k, v in F_hat.items()
-                if np.all(np.isfinite(v)) and np.abs(np.asarray(v)).max() > 0}
-        if not good:
-            raise UserError("every given fundamental matrix is zero or non-finite")
-        F_px = NViewMatrix.from_dict(good, n_views)
-        w = np.array([float(weights.get((int(i), int(j)), weights.get((int(j), int(i)), 1.0)))
-                      for i, j in F_px.pairs])
-        N = normalization_transforms(obs_view, obs_xy, n_views, image_sizes,
-                                     opt.anisotropy_threshold)
-        F_n = F_px.normalized(N)
-        if image_sizes is not None:
-            centres = np.asarray(image_sizes, float) / 2
-        else:
-            cnt = np.maximum(np.bincount(obs_view, minlength=n_views), 1)
-            centres = np.stack([np.bincount(obs_view, obs_xy[:, 0], n_views) / cnt,
-                                np.bincount(obs_view, obs_xy[:, 1], n_views) / cnt], 1)
-        # Normalised observations x_n = N_i x (affine).
-        Nv = N[obs_view]
-        xy_n = np.einsum("kij,kj->ki", Nv[:, :2, :2], obs_xy) + Nv[:, :2, 2]
-
+        F_px, F_n, w, N, centres, xy_n = _normalize(F_hat, weights, obs_view, obs_xy, n_views,
+                                                    image_sizes, opt)
     with timer("cover"):
         # Pixels per normalised unit of each observation (point-based triplet consistency).
         px_scale = 1.0 / np.sqrt(np.abs(N[:, 0, 0] * N[:, 1, 1]))
         cover = build_triplet_cover(F_px, F_n, w, centres, opt.cover,
                                     observations=(obs_view, obs_track, xy_n,
                                                   px_scale[obs_view]))
-    unplaced = dict(cover.unplaced)
-    for v in range(n_views):
-        if v not in unplaced and not cover.covered[v]:
-            unplaced[v] = "no valid triplet reaches it"
-    triplets = cover.triplets
-    m = len(triplets)
-
-    P_n = np.full((n_views, 3, 4), np.nan)
-    hist: dict[str, list[float]] = {"iteration": [], "primal": [], "dual": [],
-                                    "sigma_iteration": [], "sigma_ratio": []}
-    sig = np.zeros(m)
-    admm_iters = 0
-    if m:
-        with timer("admm"):
-            all_edges = F_n.triplet_edges(triplets)                    # (m, 3) into F_n
-            used, local = np.unique(all_edges, return_inverse=True)
-            res = admm_rank6(F_n.blocks[used], local.reshape(m, 3), opt.admm)
-            hist, sig, admm_iters = res.history, res.sigma_ratio, res.iterations
-        with timer("cameras"):
-            P_trip, ok_trip = cameras_from_nview(res.T)                # (m, 3, 3, 4)
-            P_n, placed = register_triplets(triplets, P_trip, cover.adjacency, cover.score,
-                                            n_views, valid=ok_trip)
-            for t in np.flatnonzero(~ok_trip):
-                logger.warning("triplet %s has no valid cameras (inertia / singular V_i)",
-                               triplets[t].tolist())
+    unplaced = _unplaced_by_cover(cover, n_views)
+    P_n, hist, sig, admm_iters = _admm_cameras(F_n, cover, n_views, opt, timer)
     registered = np.isfinite(P_n).all(axis=(1, 2))
     for v in np.flatnonzero(~registered):
         unplaced.setdefault(int(v), "its triplets gave no valid cameras")
-
-    X = np.full((n_tracks, 4), np.nan)
-    track_ok = np.zeros(n_tracks, bool)
-    resid_px = np.full(n_obs, np.nan)
-    ba_info = None
-    ba_stages: list[dict[str, float]] = []
-    if registered.sum() >= 3 and n_tracks:
-        reg_idx = np.flatnonzero(registered)
-        remap = np.full(n_views, -1, np.int64)
-        remap[reg_idx] = np.arange(len(reg_idx))
-        use = registered[obs_view]
-        ov, ot, oxy = remap[obs_view[use]], obs_track[use], xy_n[use]
-        P_reg = P_n[reg_idx]
-        with timer("triangulation"):
-            X, track_ok = triangulate_tracks(P_reg, ov, ot, oxy, n_tracks, opt.triangulation)
-        mask = track_ok[ot]
-        if opt.run_ba and mask.any():
-            scale = float(np.exp(np.log(np.abs(N[reg_idx, 0, 0] * N[reg_idx, 1, 1])).mean() / 2))
-            deltas = ([opt.ba.huber_delta] if opt.loss_scale_px is None else
-                      [h * scale for h in np.atleast_1d(opt.loss_scale_px)])
-            X_ba = np.where(track_ok[:, None], X, 0.0)
-            # BA frame: with the per-image N_i a normalised residual is s_i × the pixel one, so
-            # the robust cost would weigh image i by s_i (images with spread-out points less).
-            # Rescaling each image about its own centre to one shared scale S,
-            # x_b = M_i x_n with M_i = diag(S/s_i, S/s_i, 1), makes it the pixel cost × S.
-            if opt.ba_shared_scale:
-                S = scale
-                M = np.tile(np.eye(3), (len(reg_idx), 1, 1))
-                M[:, 0, 0] = S / N[reg_idx, 0, 0]
-                M[:, 1, 1] = S / N[reg_idx, 1, 1]
-                P_b, oxy_b = M @ P_reg, oxy * M[ov][:, [0, 1], [0, 1]]
-            else:
-                M, P_b, oxy_b = None, P_reg, oxy
-            with timer("ba"):
-                for k, delta in enumerate(deltas):   # a continuation when several are given
-                    ba_opt = dataclasses.replace(opt.ba, huber_delta=float(delta))
-                    stage_mask = mask
-                    warmup = k < len(deltas) - 1
-                    if warmup and opt.ba_warmup_tolerance is not None:
-                        ba_opt = dataclasses.replace(
-                            ba_opt, function_tolerance=max(opt.ba_warmup_tolerance,
-                                                           ba_opt.function_tolerance))
-                    if warmup and opt.ba_warmup_tracks_per_view:
-                        sel = _long_tracks(ov, ot, mask, n_tracks, opt.ba_warmup_tracks_per_view)
-                        if sel.sum() < 0.7 * track_ok.sum():   # else not worth a subset
-                            stage_mask = mask & sel[ot]
-                    P_b, X_ba, info = projective_bundle_adjustment(
-                        P_b, X_ba, ov, ot, oxy_b, ba_opt, obs_mask=stage_mask)
-                    if stage_mask is not mask:   # the other tracks from the new cameras
-                        X_all, _ = triangulate_tracks(P_b, ov, ot, oxy_b, n_tracks,
-                                                      opt.triangulation, obs_mask=mask)
-                        sub = np.zeros(n_tracks, bool)
-                        sub[ot[stage_mask]] = True
-                        X_ba = np.where(sub[:, None], X_ba, X_all)
-                    logger.info("BA stage %d (%s %.3g px): %d iterations, cost %.4g -> %.4g, "
-                                "%.2f s", k + 1, ba_opt.loss, delta / scale, info.iterations,
-                                info.initial_cost, info.final_cost, info.seconds)
-                    ba_stages.append(dict(loss_scale_px=float(delta / scale),
-                                          n_observations=int(stage_mask.sum()),
-                                          iterations=int(info.iterations),
-                                          initial_cost=float(info.initial_cost),
-                                          final_cost=float(info.final_cost),
-                                          seconds=float(info.seconds)))
-                    ba_info = info
-                    X_ba = np.where(np.isfinite(X_ba), X_ba, 0.0)
-                X = np.where(track_ok[:, None], X_ba, np.nan)
-            r = np.asarray(ba_info.residuals)
-            if M is not None:   # back to the per-image normalised frame
-                P_reg = np.linalg.inv(M) @ P_b
-                r = r / M[ov][:, [0, 1], [0, 1]]
-            else:
-                P_reg = P_b
-        else:
-            proj = np.einsum("kij,kj->ki", P_reg[ov], np.nan_to_num(X[ot]))
-            r = proj[:, :2] / proj[:, 2:3] - oxy
-        # Residuals to pixels: the linear part of N_i⁻¹.
-        Ninv = np.linalg.inv(N)
-        rv = np.einsum("kij,kj->ki", Ninv[obs_view[use], :2, :2], r)
-        e = np.linalg.norm(rv, axis=1)
-        e[~mask] = np.nan
-        resid_px[np.flatnonzero(use)] = e
-        P_n[reg_idx] = P_reg
-    # Denormalise: P_i ← N_i⁻¹ P_i (X is unchanged: the 3-D frame is the same).
+    X, track_ok, resid_px, ba_info, ba_stages = _triangulate_refine(
+        P_n, registered, N, obs_view, obs_track, xy_n, n_tracks, n_obs, opt, timer)
+    # Step 6, denormalise: P_i ← N_i⁻¹ P_i (X is unchanged: the 3-D frame is the same).
     P = np.linalg.inv(N) @ P_n
     P /= np.linalg.norm(P, axis=(1, 2), keepdims=True)
     times = dict(timer.times)
     times["total"] = time.perf_counter() - t_start
     return ProjectiveResult(
-        P=P, X=X, registered=registered, obs_residual_px=resid_px, triplets=triplets,
+        P=P, X=X, registered=registered, obs_residual_px=resid_px, triplets=cover.triplets,
         unplaced=unplaced, admm_history=hist, times=times, triplet_score=cover.score,
         triplet_collinearity=cover.collinearity, triplet_consistency=cover.consistency,
         triplet_sigma_ratio=sig, track_ok=track_ok, normalization=N, admm_iterations=admm_iters,

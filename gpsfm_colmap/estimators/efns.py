@@ -544,37 +544,20 @@ def _chunks(sizes: np.ndarray, max_points: int) -> list[np.ndarray]:
     return chunks
 
 
-def efns_fundamental_batch(
-    x1s: list[np.ndarray],
-    x2s: list[np.ndarray],
-    *,
-    F_inits: list[np.ndarray | None] | np.ndarray | None = None,
-    options: EFNSOptions | None = None,
-) -> tuple[np.ndarray, list[EFNSInfo]]:
-    """ML fundamental matrices of many pairs at once.
+def _normalised_inputs(x1s, x2s, F_inits, opts: EFNSOptions, Fs: np.ndarray,
+                       infos: list[EFNSInfo]):
+    """Validate and normalise every pair (sets ``Fs[k]`` to the unit given F, degenerate
+    pairs' status in ``infos``).
 
-    x1s, x2s: K arrays (N_k, 2) pixel coordinates; F_inits: None, or K entries (3, 3) or None
-    (x2ᵀ F x1 = 0, e.g. COLMAP's stored F; used as init when ``options.init == "given"`` and as
-    the fall-back returned for degenerate input).  Returns F (K, 3, 3), rank 2, unit Frobenius
-    norm, and one :class:`EFNSInfo` per pair.  Never returns NaN: degenerate pairs get the
-    init F (or zeros when there is none) with ``converged=False``.
+    Returns ``(norm, Fgiven, subsets)``: ``norm[k]`` is ``(y1 (N, 2), y2 (N, 2), H1 (3, 3),
+    H2 (3, 3))`` with ``pixel = H · ȳ`` or None for a degenerate pair; ``Fgiven[k]`` the usable
+    (3, 3) F_init or None; ``subsets[k]`` (max_points,) the fitted correspondences of a pair with
+    more than ``max_points`` (a fixed pseudo-random subset, seeded by the pair's index).
     """
-    opts = options or EFNSOptions()
-    K = len(x1s)
-    if len(x2s) != K:
-        raise ValueError("x1s and x2s must have the same length")
-    if F_inits is None:
-        F_inits = [None] * K
-    if len(F_inits) != K:
-        raise ValueError("F_inits must have one entry per pair")
-    Fs = np.zeros((K, 3, 3))
-    infos = [EFNSInfo() for _ in range(K)]
     subsets: dict[int, np.ndarray] = {}   # pair -> the fitted correspondences (max_points)
-
-    # --- validate, normalise
     norm: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray] | None] = []
     Fgiven: list[np.ndarray | None] = []
-    for k in range(K):
+    for k in range(len(x1s)):
         x1 = np.asarray(x1s[k], float).reshape(-1, 2)
         x2 = np.asarray(x2s[k], float).reshape(-1, 2)
         Fi = None if F_inits[k] is None else np.asarray(F_inits[k], float).reshape(3, 3)
@@ -607,50 +590,61 @@ def efns_fundamental_batch(
             norm.append(None)
             continue
         norm.append((y1, y2, H1, H2))
+    return norm, Fgiven, subsets
 
-    valid = np.array([nm is not None for nm in norm], bool)
-    sizes = np.array([len(nm[0]) if nm is not None else 0 for nm in norm])
-    idx_valid = np.flatnonzero(valid)
-    chunks = _chunks(sizes[idx_valid], opts.max_chunk_points)
-    for ch in progress(chunks, desc="EFNS", total=len(chunks), unit="chunk"):
-        ks = idx_valid[ch]
-        _solve_chunk(ks, norm, Fgiven, Fs, infos, opts)
 
-    # second chances for failures: the paper's midpoint step from the same start, and (when
-    # the start was a given F) Taubin's start; the lowest-cost converged answer wins
-    retry = [k for k in idx_valid if not infos[k].converged]
-    if retry and opts.retry_midpoint:
-        tries = [] if opts.step == "midpoint" else [{"step": "midpoint"}]
-        if opts.init == "given":
-            tries.append({"init": "taubin", "check_against_init": False})
-        for change in tries:
-            ropts = EFNSOptions(**{**opts.__dict__, **change, "retry_midpoint": False})
-            F2, inf2 = efns_fundamental_batch(
-                [x1s[k] for k in retry], [x2s[k] for k in retry],
-                F_inits=[Fgiven[k] for k in retry], options=ropts,
-            )
-            for j, k in enumerate(retry):
-                old, new = infos[k], inf2[j]
-                if Fgiven[k] is not None and new.rms_px_init is None:
-                    new.rms_px_init = old.rms_px_init
-                c_init = None if new.rms_px_init is None else new.rms_px_init**2 * new.n_used
-                if c_init is not None and new.cost_px2 > c_init * (1 + 1e-9):
-                    new.converged, new.status = False, "worse_than_init"
-                better = (new.converged and (not old.converged or new.cost_px2 < old.cost_px2)) or (
-                    not old.converged and new.cost_px2 < old.cost_px2
-                )
-                if better and np.all(np.isfinite(F2[j])):
-                    new.outer_rounds += old.outer_rounds
-                    new.inner_iterations += old.inner_iterations
-                    F = F2[j]
-                    if Fgiven[k] is not None and np.sum(F * Fgiven[k]) < 0:
-                        F = -F
-                    Fs[k], infos[k] = F, new
-            retry = [k for k in retry if not infos[k].converged]
-            if not retry:
-                break
-        logger.debug("EFNS: %d pairs still not converged after the retries", len(retry))
-    for k, sub in subsets.items():   # masks over all correspondences of subsampled pairs
+def _retry_improves(old: EFNSInfo, new: EFNSInfo, F_new: np.ndarray,
+                    F_given: np.ndarray | None) -> np.ndarray | None:
+    """The retry's (3, 3) ``F_new`` (sign-aligned to ``F_given``) when ``new`` beats ``old``,
+    else None; ``new`` is updated (init cost, worse_than_init, the iterations of both runs)."""
+    if F_given is not None and new.rms_px_init is None:
+        new.rms_px_init = old.rms_px_init
+    c_init = None if new.rms_px_init is None else new.rms_px_init**2 * new.n_used
+    if c_init is not None and new.cost_px2 > c_init * (1 + 1e-9):
+        new.converged, new.status = False, "worse_than_init"
+    better = (new.converged and (not old.converged or new.cost_px2 < old.cost_px2)) or (
+        not old.converged and new.cost_px2 < old.cost_px2
+    )
+    if not (better and np.all(np.isfinite(F_new))):
+        return None
+    new.outer_rounds += old.outer_rounds
+    new.inner_iterations += old.inner_iterations
+    F = F_new
+    if F_given is not None and np.sum(F * F_given) < 0:
+        F = -F
+    return F
+
+
+def _retry_failures(retry: list, x1s, x2s, Fgiven, Fs: np.ndarray, infos: list[EFNSInfo],
+                    opts: EFNSOptions) -> None:
+    """Second chances for the pairs ``retry`` that did not converge (``Fs``, ``infos`` updated
+    in place): the paper's midpoint step from the same start, and (when the start was a given
+    F) Taubin's start; the lowest-cost converged answer wins."""
+    tries = [] if opts.step == "midpoint" else [{"step": "midpoint"}]
+    if opts.init == "given":
+        tries.append({"init": "taubin", "check_against_init": False})
+    for change in tries:
+        ropts = EFNSOptions(**{**opts.__dict__, **change, "retry_midpoint": False})
+        F2, inf2 = efns_fundamental_batch(
+            [x1s[k] for k in retry], [x2s[k] for k in retry],
+            F_inits=[Fgiven[k] for k in retry], options=ropts,
+        )
+        for j, k in enumerate(retry):
+            F = _retry_improves(infos[k], inf2[j], F2[j], Fgiven[k])
+            if F is not None:
+                Fs[k], infos[k] = F, inf2[j]
+        retry = [k for k in retry if not infos[k].converged]
+        if not retry:
+            break
+    logger.debug("EFNS: %d pairs still not converged after the retries", len(retry))
+
+
+def _full_inlier_masks(subsets: dict[int, np.ndarray], x1s, x2s, Fs: np.ndarray,
+                       infos: list[EFNSInfo]) -> None:
+    """Inlier masks (N,) over all correspondences of the subsampled pairs (in place): the
+    subset's mask, or with outlier dropping every correspondence within ``threshold_px``
+    (Sampson distance) of the fitted F."""
+    for k, sub in subsets.items():
         info = infos[k]
         if info.inlier_mask is None or info.inlier_mask.shape[0] != len(sub):
             continue   # already over all (a retry) or degenerate
@@ -664,6 +658,47 @@ def efns_fundamental_batch(
             full = d <= info.threshold_px
         info.inlier_mask = full
         info.n_dropped = int(n_all - full.sum())
+
+
+def efns_fundamental_batch(
+    x1s: list[np.ndarray],
+    x2s: list[np.ndarray],
+    *,
+    F_inits: list[np.ndarray | None] | np.ndarray | None = None,
+    options: EFNSOptions | None = None,
+) -> tuple[np.ndarray, list[EFNSInfo]]:
+    """ML fundamental matrices of many pairs at once.
+
+    x1s, x2s: K arrays (N_k, 2) pixel coordinates; F_inits: None, or K entries (3, 3) or None
+    (x2ᵀ F x1 = 0, e.g. COLMAP's stored F; used as init when ``options.init == "given"`` and as
+    the fall-back returned for degenerate input).  Returns F (K, 3, 3), rank 2, unit Frobenius
+    norm, and one :class:`EFNSInfo` per pair.  Never returns NaN: degenerate pairs get the
+    init F (or zeros when there is none) with ``converged=False``.
+    """
+    opts = options or EFNSOptions()
+    K = len(x1s)
+    if len(x2s) != K:
+        raise ValueError("x1s and x2s must have the same length")
+    if F_inits is None:
+        F_inits = [None] * K
+    if len(F_inits) != K:
+        raise ValueError("F_inits must have one entry per pair")
+    Fs = np.zeros((K, 3, 3))
+    infos = [EFNSInfo() for _ in range(K)]
+    norm, Fgiven, subsets = _normalised_inputs(x1s, x2s, F_inits, opts, Fs, infos)
+
+    valid = np.array([nm is not None for nm in norm], bool)
+    sizes = np.array([len(nm[0]) if nm is not None else 0 for nm in norm])
+    idx_valid = np.flatnonzero(valid)
+    chunks = _chunks(sizes[idx_valid], opts.max_chunk_points)
+    for ch in progress(chunks, desc="EFNS", total=len(chunks), unit="chunk"):
+        ks = idx_valid[ch]
+        _solve_chunk(ks, norm, Fgiven, Fs, infos, opts)
+
+    retry = [k for k in idx_valid if not infos[k].converged]
+    if retry and opts.retry_midpoint:
+        _retry_failures(retry, x1s, x2s, Fgiven, Fs, infos, opts)
+    _full_inlier_masks(subsets, x1s, x2s, Fs, infos)
     return Fs, infos
 
 
@@ -682,15 +717,9 @@ def _drop_thresholds(dist2: np.ndarray, w: np.ndarray, opts: EFNSOptions) -> np.
     return (thr**2)[:, None]
 
 
-def _solve_chunk(
-    ks: np.ndarray,
-    norm: list,
-    Fgiven: list[np.ndarray | None],
-    Fs: np.ndarray,
-    infos: list[EFNSInfo],
-    opts: EFNSOptions,
-) -> None:
-    """Pad the pairs ``ks`` into (K, N) arrays, initialise, run EFNS, (drop outliers), finish."""
+def _pad_chunk(ks: np.ndarray, norm: list) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The normalised points of the pairs ``ks`` padded to (K, N_max, 2) arrays x̄1, x̄2 and
+    their weights (K, N_max): 1 for a point, 0 for padding (at the origin)."""
     Kc = len(ks)
     nmax = max(len(norm[k][0]) for k in ks)
     x1 = np.zeros((Kc, nmax, 2))
@@ -701,10 +730,14 @@ def _solve_chunk(
         x1[j, : len(y1)] = y1
         x2[j, : len(y2)] = y2
         w0[j, : len(y1)] = 1.0
-    # padding points sit at the origin with weight 0 (they never enter M, L or the corrections)
-    w = w0.copy()
+    return x1, x2, w0
 
-    # --- initial u (normalised coordinates)
+
+def _initial_u(ks: np.ndarray, norm: list, Fgiven: list, x1: np.ndarray, x2: np.ndarray,
+               w: np.ndarray, opts: EFNSOptions) -> np.ndarray:
+    """(K, 9) initial u = vec(F̄) in normalised coordinates: least squares, Taubin, or the given
+    F (``opts.init``); least squares where the start is not finite."""
+    Kc = len(ks)
     M, NT = _moments(x1, x2, w)
     all_given = opts.init == "given" and all(Fgiven[k] is not None for k in ks)
     if opts.init == "ls":
@@ -719,55 +752,58 @@ def _solve_chunk(
                 H1, H2 = norm[k][2], norm[k][3]
                 Fn = H2.T @ Fgiven[k] @ H1
                 u0[j] = Fn.ravel() / np.linalg.norm(Fn)
-    u0 = np.where(np.all(np.isfinite(u0), axis=1, keepdims=True), u0, _ls_init(M))
+    return np.where(np.all(np.isfinite(u0), axis=1, keepdims=True), u0, _ls_init(M))
 
-    dropping = opts.outlier_threshold_px is not None or bool(opts.outlier_sigmas)
-    # With outlier dropping the fits before the last only have to find the outliers: the
-    # one-round (Sampson/FNS) solution does, at a third of the cost of the full ML loop.
-    screen = dataclasses.replace(opts, ml=False) if dropping and opts.ml else opts
-    res = _efns_chunk(x1, x2, w, u0, screen)
-    outer, inner = res["outer"].copy(), res["inner"].copy()
 
-    def refit(rows: np.ndarray, o: EFNSOptions) -> None:
-        sub = _efns_chunk(x1[rows], x2[rows], w[rows], res["u"][rows], o,
-                          xt0=(res["xt1"][rows], res["xt2"][rows]))
-        for key in ("u", "ok", "inner_ok", "xt1", "xt2"):
-            res[key][rows] = sub[key]
-        outer[rows] += sub["outer"]
-        inner[rows] += sub["inner"]
+def _refit(res: dict, outer: np.ndarray, inner: np.ndarray, rows: np.ndarray, x1, x2, w,
+           o: EFNSOptions) -> None:
+    """Re-run :func:`_efns_chunk` on the pairs ``rows`` from their last u and corrections x̃
+    with weights ``w`` (K, N); ``res``, ``outer``, ``inner`` (K,) updated in place."""
+    sub = _efns_chunk(x1[rows], x2[rows], w[rows], res["u"][rows], o,
+                      xt0=(res["xt1"][rows], res["xt2"][rows]))
+    for key in ("u", "ok", "inner_ok", "xt1", "xt2"):
+        res[key][rows] = sub[key]
+    outer[rows] += sub["outer"]
+    inner[rows] += sub["inner"]
 
+
+def _drop_outliers(res: dict, outer, inner, x1, x2, w: np.ndarray, screen: EFNSOptions,
+                   opts: EFNSOptions):
+    """Drop correspondences whose optimally corrected distance exceeds the pair's threshold and
+    refit (at most ``max_drop_rounds`` times), then the ML fit when ``screen`` was the
+    one-round fit.  Returns ``(w (K, N) with dropped points at 0, thr2 (K, 1) squared
+    thresholds in normalised units, None when no round ran)``."""
     n_drop_rounds = 0
     thr2 = None
-    if dropping:
-        while n_drop_rounds < opts.max_drop_rounds:
-            t1, t2 = _optimal_correction_n(res["u"], x1, x2, res["xt1"], res["xt2"])
-            dist2 = np.sum(t1 * t1 + t2 * t2, axis=-1)
-            if thr2 is None:   # the thresholds come from the first fit and stay fixed
-                thr2 = _drop_thresholds(dist2, w, opts)
-            bad = (dist2 > thr2) & (w > 0)
-            # never drop below the minimum number of points
-            enough = (w > 0).sum(1) - bad.sum(1) >= _MIN_POINTS
-            bad &= enough[:, None]
-            if not bad.any():
-                break
-            w = np.where(bad, 0.0, w)
-            n_drop_rounds += 1
-            if n_drop_rounds < opts.max_drop_rounds or screen is opts:
-                refit(np.flatnonzero(bad.any(1)), screen)
-        if screen is not opts:   # the ML fit on the kept correspondences
-            refit(np.arange(Kc), opts)
+    while n_drop_rounds < opts.max_drop_rounds:
+        t1, t2 = _optimal_correction_n(res["u"], x1, x2, res["xt1"], res["xt2"])
+        dist2 = np.sum(t1 * t1 + t2 * t2, axis=-1)
+        if thr2 is None:   # the thresholds come from the first fit and stay fixed
+            thr2 = _drop_thresholds(dist2, w, opts)
+        bad = (dist2 > thr2) & (w > 0)
+        # never drop below the minimum number of points
+        enough = (w > 0).sum(1) - bad.sum(1) >= _MIN_POINTS
+        bad &= enough[:, None]
+        if not bad.any():
+            break
+        w = np.where(bad, 0.0, w)
+        n_drop_rounds += 1
+        if n_drop_rounds < opts.max_drop_rounds or screen is opts:
+            _refit(res, outer, inner, np.flatnonzero(bad.any(1)), x1, x2, w, screen)
+    if screen is not opts:   # the ML fit on the kept correspondences
+        _refit(res, outer, inner, np.arange(len(w)), x1, x2, w, opts)
+    return w, thr2
 
-    # --- finish: exact rank 2, back to pixels, Gold-Standard cost
-    u = res["u"]
-    finite = np.all(np.isfinite(u), axis=1)
-    u = np.where(finite[:, None], u, u0)
-    Fn = _rank2(u.reshape(-1, 3, 3))
+
+def _chunk_costs(Fn: np.ndarray, res: dict, x1, x2, w, ks, norm, Fgiven, opts: EFNSOptions):
+    """Gold-Standard costs (px²) of the rank-2 ``Fn`` (K, 3, 3) and of the given F (K,) (NaN
+    where none) on the used correspondences (weights ``w`` (K, N))."""
     t1, t2 = _optimal_correction_n(Fn.reshape(-1, 9), x1, x2, res["xt1"] * w[..., None],
                                    res["xt2"] * w[..., None])
     cost = np.sum(w * np.sum(t1 * t1 + t2 * t2, axis=-1), axis=1) * opts.f0**2
     # Gold-Standard cost of the given F on the same points (batched), for the caller's fall-back
     has_init = np.array([Fgiven[k] is not None for k in ks])
-    cost_init = np.full(Kc, np.nan)
+    cost_init = np.full(len(ks), np.nan)
     if has_init.any():
         ui = Fn.reshape(-1, 9).copy()
         for j, k in enumerate(ks):
@@ -776,41 +812,88 @@ def _solve_chunk(
                 ui[j] = Fi_n.ravel() / np.linalg.norm(Fi_n)
         s1, s2 = _optimal_correction_n(ui, x1, x2)
         cost_init = np.sum(w * np.sum(s1 * s1 + s2 * s2, axis=-1), axis=1) * opts.f0**2
+    return cost, cost_init
+
+
+def _fill_info(info: EFNSInfo, j: int, n: int, w, thr2, outer, inner, res: dict, cost,
+               opts: EFNSOptions) -> None:
+    """Row ``j`` of the chunk into ``info``: inlier mask of its ``n`` points, threshold,
+    counts, iterations, convergence status, cost and RMS."""
+    info.inlier_mask = w[j, :n] > 0
+    if thr2 is not None:
+        info.threshold_px = float(np.sqrt(thr2[j, 0]) * opts.f0)
+    info.n_used = int(info.inlier_mask.sum())
+    info.n_dropped = n - info.n_used
+    info.outer_rounds = int(outer[j])
+    info.inner_iterations = int(inner[j])
+    info.converged = bool(res["ok"][j])
+    if not res["inner_ok"][j]:
+        info.status = "max_inner"
+    elif not res["ok"][j]:
+        info.status = "max_outer"
+    info.cost_px2 = float(cost[j])
+    info.rms_px = float(np.sqrt(cost[j] / max(info.n_used, 1)))
+
+
+def _pixel_F(info: EFNSInfo, Fn_j: np.ndarray, H1: np.ndarray, H2: np.ndarray,
+             F_given: np.ndarray | None, finite: bool, c_init, opts: EFNSOptions) -> np.ndarray:
+    """F = H2⁻ᵀ F̄ H1⁻¹ (3, 3) in pixels, unit norm, sign-aligned to the given F (else largest
+    entry positive); the given F (or zeros) where not finite, ``info`` marked non_finite or
+    worse_than_init."""
+    F = np.linalg.inv(H2).T @ Fn_j @ np.linalg.inv(H1)
+    F /= np.linalg.norm(F)
+    if not (finite and np.all(np.isfinite(F)) and np.isfinite(info.cost_px2)):
+        info.status, info.converged = "non_finite", False
+        F = F_given / np.linalg.norm(F_given) if F_given is not None else np.zeros((3, 3))
+    elif F_given is not None:
+        Fi = F_given
+        c_init = float(c_init)
+        info.rms_px_init = float(np.sqrt(c_init / max(info.n_used, 1)))
+        if np.sum(F * Fi) < 0:
+            F = -F
+        worse = info.cost_px2 > c_init * (1 + 1e-9) + 1e-12
+        if opts.check_against_init and np.isfinite(c_init) and worse:
+            info.status, info.converged = "worse_than_init", False
+    else:
+        F = F * np.sign(F.ravel()[np.argmax(np.abs(F))])
+    return F
+
+
+def _solve_chunk(
+    ks: np.ndarray,
+    norm: list,
+    Fgiven: list[np.ndarray | None],
+    Fs: np.ndarray,
+    infos: list[EFNSInfo],
+    opts: EFNSOptions,
+) -> None:
+    """Pad the pairs ``ks`` into (K, N) arrays, initialise, run EFNS, (drop outliers), finish."""
+    x1, x2, w0 = _pad_chunk(ks, norm)
+    # padding points sit at the origin with weight 0 (they never enter M, L or the corrections)
+    w = w0.copy()
+    u0 = _initial_u(ks, norm, Fgiven, x1, x2, w, opts)
+
+    dropping = opts.outlier_threshold_px is not None or bool(opts.outlier_sigmas)
+    # With outlier dropping the fits before the last only have to find the outliers: the
+    # one-round (Sampson/FNS) solution does, at a third of the cost of the full ML loop.
+    screen = dataclasses.replace(opts, ml=False) if dropping and opts.ml else opts
+    res = _efns_chunk(x1, x2, w, u0, screen)
+    outer, inner = res["outer"].copy(), res["inner"].copy()
+    thr2 = None
+    if dropping:
+        w, thr2 = _drop_outliers(res, outer, inner, x1, x2, w, screen, opts)
+
+    # --- finish: exact rank 2, back to pixels, Gold-Standard cost
+    u = res["u"]
+    finite = np.all(np.isfinite(u), axis=1)
+    u = np.where(finite[:, None], u, u0)
+    Fn = _rank2(u.reshape(-1, 3, 3))
+    cost, cost_init = _chunk_costs(Fn, res, x1, x2, w, ks, norm, Fgiven, opts)
     for j, k in enumerate(ks):
         info = infos[k]
-        H1, H2 = norm[k][2], norm[k][3]
-        F = np.linalg.inv(H2).T @ Fn[j] @ np.linalg.inv(H1)
-        F /= np.linalg.norm(F)
-        n = len(norm[k][0])
-        info.inlier_mask = w[j, :n] > 0
-        if thr2 is not None:
-            info.threshold_px = float(np.sqrt(thr2[j, 0]) * opts.f0)
-        info.n_used = int(info.inlier_mask.sum())
-        info.n_dropped = n - info.n_used
-        info.outer_rounds = int(outer[j])
-        info.inner_iterations = int(inner[j])
-        info.converged = bool(res["ok"][j])
-        if not res["inner_ok"][j]:
-            info.status = "max_inner"
-        elif not res["ok"][j]:
-            info.status = "max_outer"
-        info.cost_px2 = float(cost[j])
-        info.rms_px = float(np.sqrt(cost[j] / max(info.n_used, 1)))
-        if not (finite[j] and np.all(np.isfinite(F)) and np.isfinite(info.cost_px2)):
-            info.status, info.converged = "non_finite", False
-            F = Fgiven[k] / np.linalg.norm(Fgiven[k]) if Fgiven[k] is not None else np.zeros((3, 3))
-        elif Fgiven[k] is not None:
-            Fi = Fgiven[k]
-            c_init = float(cost_init[j])
-            info.rms_px_init = float(np.sqrt(c_init / max(info.n_used, 1)))
-            if np.sum(F * Fi) < 0:
-                F = -F
-            worse = info.cost_px2 > c_init * (1 + 1e-9) + 1e-12
-            if opts.check_against_init and np.isfinite(c_init) and worse:
-                info.status, info.converged = "worse_than_init", False
-        else:
-            F = F * np.sign(F.ravel()[np.argmax(np.abs(F))])
-        Fs[k] = F
+        _fill_info(info, j, len(norm[k][0]), w, thr2, outer, inner, res, cost, opts)
+        Fs[k] = _pixel_F(info, Fn[j], norm[k][2], norm[k][3], Fgiven[k], finite[j],
+                         cost_init[j], opts)
         if not info.converged:
             logger.debug("EFNS pair %d: %s", k, info.status)
 

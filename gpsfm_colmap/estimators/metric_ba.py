@@ -31,7 +31,6 @@ __all__ = [
     "build_reconstruction",
     "metric_refinement",
     "bundle_adjust",
-    "triangulate_from_database",
     "database_cache",
     "triangulator_options",
 ]
@@ -102,6 +101,134 @@ def _model_name(model: Any) -> str:
     return model if isinstance(model, str) else getattr(model, "name", str(model))
 
 
+def _add_cameras(rec: pycolmap.Reconstruction, cameras: Mapping[int, Any],
+                 images: Mapping[int, Any], image_ids: np.ndarray, K: np.ndarray) -> None:
+    """One camera (with a trivial rig) per database camera used by a registered image.
+
+    ``image_ids`` (n,), ``K`` (n, 3, 3): the focal is the mean of the camera's images' focals
+    ``(K_00 + K_11) / 2``; the principal point is the database's, the distortion 0.
+    """
+    cam_of = np.array([images[int(i)].camera_id for i in image_ids], dtype=np.int64)
+    focal_img = 0.5 * (K[:, 0, 0] + K[:, 1, 1])
+    for camera_id in np.unique(cam_of):
+        db_cam = cameras[int(camera_id)]
+        f = float(np.mean(focal_img[cam_of == camera_id]))
+        cam = pycolmap.Camera.create_from_model_name(
+            int(camera_id), _model_name(db_cam.model), f, int(db_cam.width), int(db_cam.height))
+        params = np.array(cam.params, dtype=float)
+        db_params = np.asarray(db_cam.params, dtype=float)
+        pp_idx = list(cam.principal_point_idxs())
+        if db_params.shape == params.shape:
+            params[pp_idx] = db_params[pp_idx]
+        params[list(cam.focal_length_idxs())] = f
+        params[list(cam.extra_params_idxs())] = 0.0
+        cam.params = params
+        cam.has_prior_focal_length = bool(getattr(db_cam, "has_prior_focal_length", False))
+        rec.add_camera_with_trivial_rig(cam)
+
+
+def _add_images(rec: pycolmap.Reconstruction, images: Mapping[int, Any],
+                keypoints: Mapping[int, np.ndarray], image_ids: np.ndarray, R: np.ndarray,
+                t: np.ndarray) -> None:
+    """The images ``image_ids`` (n,) with all their keypoints and registered trivial frames of
+    pose cam_from_world ``(R (n, 3, 3), t (n, 3))``."""
+    for k, image_id in enumerate(image_ids):
+        db_im = images[int(image_id)]
+        kp = np.asarray(keypoints[int(image_id)], dtype=np.float64)[:, :2]
+        im = pycolmap.Image(name=db_im.name, keypoints=np.ascontiguousarray(kp),
+                            camera_id=int(db_im.camera_id), image_id=int(image_id))
+        pose = pycolmap.Rigid3d(pycolmap.Rotation3d(R[k]), t[k])
+        rec.add_image_with_trivial_frame(im, pose)
+
+
+def _valid_observations(image_ids: np.ndarray, keypoints: Mapping[int, np.ndarray],
+                        X: np.ndarray, oi: np.ndarray, op: np.ndarray, ot: np.ndarray):
+    """The observations of registered images, existing keypoints and finite points.
+
+    ``oi``, ``op``, ``ot`` (n_obs,): image id, keypoint index, row of ``X`` (m, 3).  Returns
+    ``(oi, op, ot, k_of)`` of the valid ones (``k_of``: row of the image in ``image_ids``),
+    ``kp_all`` (sum n_kp, 2) the registered images' keypoints one after the other,
+    ``kp_offset`` (n + 1,) where each image's start and ``n_kp`` (n,) their counts.
+    """
+    n = len(image_ids)
+    # row of each observation's image in image_ids (-1: not registered)
+    sorter = np.argsort(image_ids)
+    pos = np.clip(np.searchsorted(image_ids, oi, sorter=sorter), 0, max(n - 1, 0))
+    k_of = sorter[pos] if n else np.full(len(oi), -1)
+    k_of = np.where(image_ids[k_of] == oi, k_of, -1) if n else k_of
+    kp_all = [np.asarray(keypoints[int(i)], dtype=np.float64)[:, :2] for i in image_ids]
+    n_kp = np.array([len(k) for k in kp_all], dtype=np.int64)
+    kp_offset = np.concatenate([[0], np.cumsum(n_kp)])
+    kp_all = np.concatenate(kp_all) if n else np.zeros((0, 2))
+    valid = (k_of >= 0) & (ot >= 0) & (ot < len(X)) & (op >= 0)
+    valid[valid] &= op[valid] < n_kp[k_of[valid]]
+    valid[valid] &= np.all(np.isfinite(X[ot[valid]]), axis=1)
+    oi, op, ot, k_of = oi[valid], op[valid], ot[valid], k_of[valid]
+    return oi, op, ot, k_of, kp_all, kp_offset, n_kp
+
+
+def _pinhole_errors(K, R, t, X, xy, k_of, ot) -> np.ndarray:
+    """(k,) reprojection error in px of the observations ``xy`` (k, 2) of points ``X[ot]`` in
+    images ``k_of`` with the pinhole part ``K (R X + t)``; inf where not finite."""
+    Xc = np.einsum("oij,oj->oi", R[k_of], X[ot]) + t[k_of]
+    x = np.einsum("oij,oj->oi", K[k_of], Xc)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        err = np.linalg.norm(x[:, :2] / x[:, 2:3] - xy, axis=1)
+    return np.where(np.isfinite(err), err, np.inf)
+
+
+def _one_per_track_image(oi, op, ot, k_of, err):
+    """Of several observations of a track in one image only the one with the smallest error
+    ``err`` (k,); returns ``(oi, op, ot, err)`` sorted by track, image."""
+    order = np.lexsort((err, k_of, ot))  # by track, image, error
+    oi, op, ot, k_of = oi[order], op[order], ot[order], k_of[order]
+    first = np.ones(len(ot), dtype=bool)
+    first[1:] = (ot[1:] != ot[:-1]) | (k_of[1:] != k_of[:-1])
+    return oi[first], op[first], ot[first], err[order][first]
+
+
+def _one_track_per_keypoint(oi, op, ot, err, n_kp):
+    """A keypoint claimed by two tracks stays with the one that reprojects best.
+
+    ``n_kp`` (n,) keypoints per image bounds the keypoint index.  Returns ``(oi, op, ot, err,
+    n_conflicts)``: the kept observations and how many were dropped.
+    """
+    key = oi * (int(n_kp.max(initial=0)) + 1) + op
+    order = np.lexsort((ot, err, key))
+    _, keep_idx = np.unique(key[order], return_index=True)
+    keep = np.zeros(len(ot), dtype=bool)
+    keep[order[keep_idx]] = True
+    n_conflicts = int(np.sum(~keep))
+    return oi[keep], op[keep], ot[keep], err[keep], n_conflicts
+
+
+def _add_points(rec: pycolmap.Reconstruction, X: np.ndarray, oi, op, ot, err,
+                min_track_length: int) -> tuple[int, float]:
+    """One 3D point (``point3D_id = j + 1``) per track ``j`` with at least ``min_track_length``
+    observations ``(oi, op, ot)`` (k,).  Returns (points added, median ``err`` (k,) of their
+    observations in px, NaN when none)."""
+    # group by track
+    order = np.argsort(ot, kind="stable")
+    oi, op, ot, err = oi[order], op[order], ot[order], err[order]
+    tracks, starts, counts = np.unique(ot, return_index=True, return_counts=True)
+    long_enough = counts >= min_track_length
+    # The one Python loop left (pycolmap adds points one by one); plain ints and
+    # Track.add_element(image_id, point2D_idx) are ~2.5x faster than TrackElement lists.
+    oil, opl = oi.tolist(), op.tolist()
+    for j, s, e in zip(tracks[long_enough].tolist(), starts[long_enough].tolist(),
+                       (starts + counts)[long_enough].tolist()):
+        track = pycolmap.Track()
+        for i, p in zip(oil[s:e], opl[s:e]):
+            track.add_element(i, p)
+        pt = pycolmap.Point3D()
+        pt.xyz = X[j]
+        pt.track = track
+        rec.add_point3D_with_id(j + 1, pt)
+    rec.update_point_3d_errors()
+    used = np.repeat(long_enough, counts)
+    return int(long_enough.sum()), float(np.median(err[used])) if used.any() else float("nan")
+
+
 def build_reconstruction(
     cameras: Mapping[int, Any],
     images: Mapping[int, Any],
@@ -143,95 +270,20 @@ def build_reconstruction(
     if K.shape != (n, 3, 3) or R.shape != (n, 3, 3) or t.shape != (n, 3):
         raise ValueError("K, R, t must be (n, 3, 3), (n, 3, 3), (n, 3) for n image_ids")
     rec = pycolmap.Reconstruction()
-
-    # cameras: one per database camera used by a registered image
-    cam_of = np.array([images[int(i)].camera_id for i in image_ids], dtype=np.int64)
-    focal_img = 0.5 * (K[:, 0, 0] + K[:, 1, 1])
-    for camera_id in np.unique(cam_of):
-        db_cam = cameras[int(camera_id)]
-        f = float(np.mean(focal_img[cam_of == camera_id]))
-        cam = pycolmap.Camera.create_from_model_name(
-            int(camera_id), _model_name(db_cam.model), f, int(db_cam.width), int(db_cam.height))
-        params = np.array(cam.params, dtype=float)
-        db_params = np.asarray(db_cam.params, dtype=float)
-        pp_idx = list(cam.principal_point_idxs())
-        if db_params.shape == params.shape:
-            params[pp_idx] = db_params[pp_idx]
-        params[list(cam.focal_length_idxs())] = f
-        params[list(cam.extra_params_idxs())] = 0.0
-        cam.params = params
-        cam.has_prior_focal_length = bool(getattr(db_cam, "has_prior_focal_length", False))
-        rec.add_camera_with_trivial_rig(cam)
-
-    # images, with all keypoints and registered trivial frames
-    for k, image_id in enumerate(image_ids):
-        db_im = images[int(image_id)]
-        kp = np.asarray(keypoints[int(image_id)], dtype=np.float64)[:, :2]
-        im = pycolmap.Image(name=db_im.name, keypoints=np.ascontiguousarray(kp),
-                            camera_id=int(db_im.camera_id), image_id=int(image_id))
-        pose = pycolmap.Rigid3d(pycolmap.Rotation3d(R[k]), t[k])
-        rec.add_image_with_trivial_frame(im, pose)
-
+    _add_cameras(rec, cameras, images, image_ids, K)
+    _add_images(rec, images, keypoints, image_ids, R, t)
     # observations: keep valid ones, one per (track, image) (the best), one track per keypoint
-    oi = np.asarray(obs_image_id, dtype=np.int64)
-    op = np.asarray(obs_point2D_idx, dtype=np.int64)
-    ot = np.asarray(obs_track, dtype=np.int64)
-    # row of each observation's image in image_ids (-1: not registered)
-    sorter = np.argsort(image_ids)
-    pos = np.clip(np.searchsorted(image_ids, oi, sorter=sorter), 0, max(n - 1, 0))
-    k_of = sorter[pos] if n else np.full(len(oi), -1)
-    k_of = np.where(image_ids[k_of] == oi, k_of, -1) if n else k_of
-    kp_all = [np.asarray(keypoints[int(i)], dtype=np.float64)[:, :2] for i in image_ids]
-    n_kp = np.array([len(k) for k in kp_all], dtype=np.int64)
-    kp_offset = np.concatenate([[0], np.cumsum(n_kp)])
-    kp_all = np.concatenate(kp_all) if n else np.zeros((0, 2))
-    valid = (k_of >= 0) & (ot >= 0) & (ot < len(X)) & (op >= 0)
-    valid[valid] &= op[valid] < n_kp[k_of[valid]]
-    valid[valid] &= np.all(np.isfinite(X[ot[valid]]), axis=1)
-    oi, op, ot, k_of = oi[valid], op[valid], ot[valid], k_of[valid]
+    oi, op, ot, k_of, kp_all, kp_offset, n_kp = _valid_observations(
+        image_ids, keypoints, X, np.asarray(obs_image_id, dtype=np.int64),
+        np.asarray(obs_point2D_idx, dtype=np.int64), np.asarray(obs_track, dtype=np.int64))
     # reprojection error with the pinhole part, for choosing among duplicates
-    xy = kp_all[kp_offset[k_of] + op]
-    Xc = np.einsum("oij,oj->oi", R[k_of], X[ot]) + t[k_of]
-    x = np.einsum("oij,oj->oi", K[k_of], Xc)
-    with np.errstate(invalid="ignore", divide="ignore"):
-        err = np.linalg.norm(x[:, :2] / x[:, 2:3] - xy, axis=1)
-    err = np.where(np.isfinite(err), err, np.inf)
-    order = np.lexsort((err, k_of, ot))  # by track, image, error
-    oi, op, ot, k_of = oi[order], op[order], ot[order], k_of[order]
-    first = np.ones(len(ot), dtype=bool)
-    first[1:] = (ot[1:] != ot[:-1]) | (k_of[1:] != k_of[:-1])
-    oi, op, ot, err = oi[first], op[first], ot[first], err[order][first]
-    # a keypoint claimed by two tracks: it stays with the one that reprojects best
-    key = oi * (int(n_kp.max(initial=0)) + 1) + op
-    order = np.lexsort((ot, err, key))
-    _, keep_idx = np.unique(key[order], return_index=True)
-    keep = np.zeros(len(ot), dtype=bool)
-    keep[order[keep_idx]] = True
-    n_conflicts = int(np.sum(~keep))
-    oi, op, ot, err = oi[keep], op[keep], ot[keep], err[keep]
-    # group by track
-    order = np.argsort(ot, kind="stable")
-    oi, op, ot, err = oi[order], op[order], ot[order], err[order]
-    tracks, starts, counts = np.unique(ot, return_index=True, return_counts=True)
-    long_enough = counts >= min_track_length
-    # The one Python loop left (pycolmap adds points one by one); plain ints and
-    # Track.add_element(image_id, point2D_idx) are ~2.5x faster than TrackElement lists.
-    oil, opl = oi.tolist(), op.tolist()
-    for j, s, e in zip(tracks[long_enough].tolist(), starts[long_enough].tolist(),
-                       (starts + counts)[long_enough].tolist()):
-        track = pycolmap.Track()
-        for i, p in zip(oil[s:e], opl[s:e]):
-            track.add_element(i, p)
-        pt = pycolmap.Point3D()
-        pt.xyz = X[j]
-        pt.track = track
-        rec.add_point3D_with_id(j + 1, pt)
-    rec.update_point_3d_errors()
-    used = np.repeat(long_enough, counts)
+    err = _pinhole_errors(K, R, t, X, kp_all[kp_offset[k_of] + op], k_of, ot)
+    oi, op, ot, err = _one_per_track_image(oi, op, ot, k_of, err)
+    oi, op, ot, err, n_conflicts = _one_track_per_keypoint(oi, op, ot, err, n_kp)
+    n_points, median_err = _add_points(rec, X, oi, op, ot, err, min_track_length)
     logger.info("reconstruction built: %d cameras, %d images, %d points (%d conflicting "
                 "observations dropped), median observation reprojection error %.3f px",
-                rec.num_cameras(), rec.num_reg_images(), int(long_enough.sum()), n_conflicts,
-                float(np.median(err[used])) if used.any() else float("nan"))
+                rec.num_cameras(), rec.num_reg_images(), n_points, n_conflicts, median_err)
     return rec
 
 
@@ -433,25 +485,3 @@ def metric_refinement(rec: pycolmap.Reconstruction, options: MetricBAOptions | N
     info["final"] = _stats(rec)
     info["seconds"] = time.perf_counter() - t_start
     return info
-
-
-def triangulate_from_database(rec: pycolmap.Reconstruction, database_path: str,
-                              options: MetricBAOptions | None = None) -> dict:
-    """Triangulate the database's matches into ``rec`` with its poses fixed (in place).
-
-    For every registered image ``IncrementalTriangulator.triangulate_image``, then
-    ``complete_all_tracks`` and ``merge_all_tracks``.  ``database_path`` must be a temporary copy
-    (see :func:`metric_refinement`).  Returns counts; raises ``ValueError`` when the database
-    does not fit ``rec`` (names, keypoint counts).
-    """
-    o = options or MetricBAOptions()
-    tri = _open_triangulator(rec, database_path, o)
-    if tri is None:
-        raise ValueError("the database does not fit the reconstruction (see the log)")
-    tr, topt = tri["triangulator"], tri["options"]
-    t0 = time.perf_counter()
-    out = dict(triangulated=int(sum(tr.triangulate_image(topt, i) for i in rec.reg_image_ids())))
-    out["completed"] = int(tr.complete_all_tracks(topt))
-    out["merged"] = int(tr.merge_all_tracks(topt))
-    out["seconds"] = time.perf_counter() - t0
-    return out

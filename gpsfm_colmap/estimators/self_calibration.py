@@ -433,6 +433,284 @@ def _cheirality_fraction(Pm: np.ndarray, Xm: np.ndarray, obs: tuple | None) -> f
     return float(np.mean(d > 0))
 
 
+def _check_inputs(P, X, principal_points, image_sizes, camera_index, focal_prior):
+    """Validated inputs of :func:`self_calibrate` as float / int arrays.
+
+    Returns ``(P (n, 3, 4), X (m, 4), sizes (n, 2), pp (n, 2), cam (n,), n_cam, prior
+    (n_cam,))``: principal points default to the image centres, ``cam`` to one camera per image,
+    ``prior`` to NaN (no prior).  Raises ``ValueError`` on wrong shapes.
+    """
+    P = np.asarray(P, dtype=float)
+    X = np.asarray(X, dtype=float)
+    n = P.shape[0]
+    if P.ndim != 3 or P.shape[1:] != (3, 4):
+        raise ValueError(f"P must be (n, 3, 4), got {P.shape}")
+    if X.ndim != 2 or X.shape[1] != 4:
+        raise ValueError(f"X must be (m, 4), got {X.shape}")
+    if n < 2:
+        raise ValueError("self-calibration needs at least 2 cameras")
+    sizes = np.asarray(image_sizes, dtype=float).reshape(n, 2)
+    pp = (sizes / 2.0) if principal_points is None else np.asarray(principal_points, float)
+    pp = pp.reshape(n, 2)
+    cam = np.arange(n) if camera_index is None else np.asarray(camera_index, dtype=int).ravel()
+    if cam.shape != (n,) or cam.min() < 0:
+        raise ValueError("camera_index must be (n,) non-negative ints")
+    n_cam = int(cam.max()) + 1
+    prior = np.full(n_cam, np.nan) if focal_prior is None else np.asarray(focal_prior, float)
+    prior = prior.ravel()
+    if prior.shape != (n_cam,):
+        raise ValueError(f"focal_prior must be ({n_cam},), got {prior.shape}")
+    if n < 3:
+        logger.warning("self-calibration from %d images is unreliable (needs >= 3)", n)
+    return P, X, sizes, pp, cam, n_cam, prior
+
+
+def _reference_permutation(n: int, obs_image_index, obs_point_index):
+    """The reference image (canonical frame ``P_ref = [I | 0]``): the most observed one.
+
+    Returns ``(ref, perm (n,), inv_perm (n,), obs)``: ``perm`` puts ``ref`` first (``P[perm]``),
+    ``inv_perm`` undoes it, ``obs`` is ``(image index in the permuted order (n_obs,), point index
+    (n_obs,))`` or None without observations.
+    """
+    ref = 0
+    obs = None
+    if obs_image_index is not None and obs_point_index is not None:
+        obs_i = np.asarray(obs_image_index, int)
+        obs = (obs_i, np.asarray(obs_point_index, int))
+        if obs_i.size:
+            ref = int(np.argmax(np.bincount(obs_i, minlength=n)))
+    perm = np.r_[ref, np.delete(np.arange(n), ref)]
+    inv_perm = np.argsort(perm)
+    if obs is not None:
+        obs = (inv_perm[obs[0]], obs[1])
+    return ref, perm, inv_perm, obs
+
+
+def _prenormalise(P, sizes, pp, cam, n_cam, prior):
+    """Step 1: pre-normalise by ``K0_i = [[f0, 0, u0], [0, f0, v0], [0, 0, 1]]``, f0 = max(w, h).
+
+    Returns ``(Pn (n, 3, 4) = K0_i⁻¹ P_i of unit Frobenius norm, f0 (n,), f0_cam (n_cam,) the f0
+    of each group's first image, log_prior (n_cam,) = log(prior / f0_cam), NaN without prior)``.
+    """
+    n = P.shape[0]
+    f0 = sizes.max(axis=1)
+    K0 = np.zeros((n, 3, 3))
+    K0[:, 0, 0] = K0[:, 1, 1] = f0
+    K0[:, :2, 2] = pp
+    K0[:, 2, 2] = 1.0
+    Pn = np.linalg.solve(K0, P)
+    Pn /= np.linalg.norm(Pn, axis=(1, 2), keepdims=True)
+    # focal priors in units of the group's f0 (f0 of its first image)
+    f0_cam = np.array([f0[cam == c][0] if np.any(cam == c) else np.nan for c in range(n_cam)])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        log_prior = np.log(prior / f0_cam)
+    return Pn, f0, f0_cam, log_prior
+
+
+def _canonical_frame(Pn: np.ndarray, X: np.ndarray):
+    """The canonical frame ``A = [Pn_0; C_0ᵀ]`` so that ``Pn_0 A⁻¹ = [I | 0]``.
+
+    Returns ``(Pc (n, 3, 4) = Pn A⁻¹ of unit norm, Pc_0 = [I | 0] exactly, Xc (m, 4) = X Aᵀ,
+    Ainv (4, 4))``.
+    """
+    C0 = _null_vectors(Pn[:1])[0]
+    Afr = np.vstack([Pn[0], C0])
+    Ainv = np.linalg.inv(Afr)
+    Pc = Pn @ Ainv
+    Pc /= np.linalg.norm(Pc, axis=(1, 2), keepdims=True)
+    Pc[0] = np.hstack([np.eye(3), np.zeros((3, 1))])  # exact by construction up to rounding
+    Xc = X @ Afr.T  # points in the canonical frame
+    return Pc, Xc, Ainv
+
+
+def _start_values(prob: _Problem, Pc, f0, log_prior, opt: SelfCalibrationOptions):
+    """Step 2: start values ``θ`` and which of them to refine.
+
+    The linear absolute dual quadric ``Q∞*`` made rank 3 and, for a grid of reference focal
+    lengths ``g`` (multiples of ``f0``, plus the prior's), the plane at infinity given ``g``.
+    Returns ``(starts [(name, θ (n_params,))], start_costs (n_starts,), chosen)``: ``chosen``
+    indexes the linear starts and the ``num_refined_candidates`` cheapest grid starts.
+    """
+    cam = prob.cam
+    starts: list[tuple[str, np.ndarray]] = []
+    Q = _linear_adq(Pc, opt.linear_soft_weight)
+    res = _plane_from_adq(Q)
+    if res is not None:
+        starts.append(("linear_adq", prob.initial_theta(*res)))
+    grid = np.geomspace(opt.focal_grid_min, opt.focal_grid_max, opt.focal_grid_size)
+    if np.isfinite(log_prior[cam[0]]):
+        grid = np.append(grid, np.exp(log_prior[cam[0]]))
+    for g in grid:
+        p = _plane_given_focal(Pc, g)
+        if p is not None:
+            starts.append((f"focal_grid:{g * f0[0]:.0f}px", prob.initial_theta(p, g)))
+    if not starts:
+        raise RuntimeError("self-calibration: no start value could be computed")
+    start_costs = np.array([0.5 * np.sum(prob.residuals(th) ** 2) for _, th in starts])
+    order = np.argsort(start_costs)
+    # always refine the linear ADQ starts, plus the best grid starts
+    chosen = [i for i in order if starts[i][0].startswith("linear")]
+    chosen += [i for i in order if i not in chosen][: opt.num_refined_candidates]
+    return starts, start_costs, chosen
+
+
+def _refine_candidates(prob: _Problem, starts, start_costs, chosen, Pc, Xc, obs,
+                       opt: SelfCalibrationOptions) -> list[dict]:
+    """Step 3: refine each chosen start (``least_squares``) and measure its cheirality.
+
+    ``Pc`` (n, 3, 4), ``Xc`` (m, 4) in the canonical frame.  Returns one dict per successful
+    refinement: name, theta (n_params,), cost, nfev, cheirality (fraction in front, a reflection
+    being free), start_cost.  Raises ``RuntimeError`` when every refinement failed.
+    """
+    candidates = []
+    for i in chosen:
+        name, th0 = starts[i]
+        try:
+            sol = least_squares(prob.residuals, th0, jac="2-point", method="trf",
+                                loss=opt.loss,
+                                max_nfev=opt.max_nfev, ftol=opt.ftol, xtol=opt.xtol,
+                                gtol=opt.gtol, x_scale="jac")
+        except (ValueError, np.linalg.LinAlgError) as e:  # pragma: no cover - defensive
+            logger.debug("self-calibration start %s failed: %s", name, e)
+            continue
+        Hc = prob.H(sol.x)
+        Pm = Pc @ Hc
+        Xm = np.linalg.solve(Hc, Xc.T).T
+        frac = _cheirality_fraction(Pm, Xm, obs)
+        frac = max(frac, 1.0 - frac)  # a reflection is free
+        candidates.append(dict(name=name, theta=sol.x, cost=float(sol.cost), nfev=int(sol.nfev),
+                               cheirality=frac, start_cost=float(start_costs[i])))
+    if not candidates:
+        raise RuntimeError("self-calibration: every refinement failed")
+    return candidates
+
+
+def _best_candidate(candidates: list[dict], opt: SelfCalibrationOptions) -> dict:
+    """The lowest-cost candidate among those within ``cheirality_slack`` of the best cheirality."""
+    best_frac = max(c["cheirality"] for c in candidates)
+    ok = [c for c in candidates if c["cheirality"] >= best_frac - opt.cheirality_slack]
+    return min(ok, key=lambda c: c["cost"])
+
+
+def _upgrade(theta: np.ndarray, prob: _Problem, Ainv: np.ndarray, P: np.ndarray, X: np.ndarray,
+             obs, opt: SelfCalibrationOptions):
+    """Step 4: ``H`` in the input (pixel) frame with cheirality and the similarity gauge fixed.
+
+    ``P`` (n, 3, 4), ``X`` (m, 4) the (permuted) input, ``Ainv`` (4, 4) the canonical frame.
+    Returns ``(H (4, 4), K (n, 3, 3), R (n, 3, 3), t (n, 3), Xm (m, 3) metric points (NaN at
+    infinity), cheirality fraction, reflected?, d the median camera distance that became 1)``.
+    """
+    H = Ainv @ prob.H(theta)
+    H /= np.linalg.norm(H)
+    Pm = P @ H
+    Xh = np.linalg.solve(H, X.T).T
+    frac = _cheirality_fraction(Pm, Xh, obs)
+    reflected = frac < 0.5
+    if reflected:
+        H = H @ np.diag([-1.0, -1.0, -1.0, 1.0])
+        Pm = P @ H
+        Xh = np.linalg.solve(H, X.T).T
+        frac = _cheirality_fraction(Pm, Xh, obs)
+    K, R, t = decompose_cameras(Pm)
+    centres = -np.einsum("nji,nj->ni", R, t)
+    c_bar = centres.mean(axis=0)
+    d = float(np.median(np.linalg.norm(centres - c_bar, axis=1)))
+    if not np.isfinite(d) or d <= 0:
+        d = 1.0
+    S = np.eye(4)
+    S[:3, :3] *= d
+    S[:3, 3] = c_bar
+    H = H @ S
+    Pm = P @ H
+    K, R, t = decompose_cameras(Pm)
+    Xh = np.linalg.solve(H, X.T).T
+    with np.errstate(invalid="ignore", divide="ignore"):
+        scale = np.linalg.norm(Xh, axis=1)
+        at_inf = ~(np.abs(Xh[:, 3]) > opt.at_infinity_tol * scale)
+        Xm = Xh[:, :3] / Xh[:, 3:4]
+    Xm[at_inf | ~np.all(np.isfinite(Xh), axis=1)] = np.nan
+    return H, K, R, t, Xm, frac, reflected, d
+
+
+def _diagnostics(best: dict, candidates: list[dict], K, pp, r, frac, reflected, d) -> dict:
+    """``info`` of the result: the winner, every candidate (without θ), cheirality, the RMS of
+    skew / aspect / principal point (``K`` (n, 3, 3), ``pp`` (n, 2)) and of the residuals
+    ``r``, the gauge scale ``d``."""
+    fK = 0.5 * (K[:, 0, 0] + K[:, 1, 1])
+    return dict(
+        method=best["name"],
+        cost=best["cost"],
+        nfev=best["nfev"],
+        candidates=[{k: v for k, v in c.items() if k != "theta"} for c in candidates],
+        cheirality_fraction=frac,
+        reflected=bool(reflected),
+        rms_skew=float(np.sqrt(np.mean((K[:, 0, 1] / fK) ** 2))),
+        rms_aspect=float(np.sqrt(np.mean(((K[:, 0, 0] - K[:, 1, 1]) / fK) ** 2))),
+        rms_principal_point_px=float(np.sqrt(np.mean(np.sum((K[:, :2, 2] - pp) ** 2, axis=1)))),
+        residual_rms=float(np.sqrt(np.mean(r ** 2))),
+        scale_median_camera_distance=d,
+    )
+
+
+def _judge(info: dict, focal: np.ndarray, frac: float, reflected: bool, name: str, ref: int,
+           opt: SelfCalibrationOptions) -> None:
+    """Log the upgrade (``focal`` (n_cam,) px, cheirality fraction ``frac``, start ``name``) and
+    set ``info["reference_image_index"]`` and ``info["ok"]``: the constraints fit to at most
+    ``max_residual_rms`` and at least ``min_cheirality`` of the points lie in front."""
+    logger.info("self-calibration: %s; %.1f %% of the observed points in front of their cameras%s; "
+                "calibration constraints fit to RMS %.2g (%s %g); started from %s",
+                _focal_text(focal), 100.0 * frac,
+                " (after mirroring the upgrade: its sign is arbitrary, this is expected)"
+                if reflected else "", info["residual_rms"],
+                "consistent: at most" if info["residual_rms"] <= opt.max_residual_rms else
+                "inconsistent: above", opt.max_residual_rms, _start_text(name))
+    info["reference_image_index"] = ref
+    info["ok"] = bool(info["residual_rms"] <= opt.max_residual_rms
+                      and frac >= opt.min_cheirality)
+    if not info["ok"]:
+        logger.warning("self-calibration found no consistent metric upgrade (constraint "
+                       "residual RMS %.3g, %.0f %% of points in front): the projective "
+                       "reconstruction is probably inconsistent", info["residual_rms"],
+                       100 * frac)
+
+
+def _alternatives(candidates: list[dict], theta: np.ndarray, upgrade, prob: _Problem, Pc, f0,
+                  f0_cam, inv_perm, opt: SelfCalibrationOptions) -> list[SelfCalibrationResult]:
+    """The other upgrades, best first, for the caller to rank on the images (e.g. by a metric
+    bundle adjustment on a few tracks): the other refined candidates, then the unrefined
+    upgrades for ``fallback_focals``.  ``upgrade(θ)`` is :func:`_upgrade` of this problem;
+    ``inv_perm`` (n,) puts K, R, t back in the input order."""
+    alternatives = []
+    seen = [theta]
+    for c in sorted(candidates, key=lambda c: c["cost"]):
+        # refinements that converged to the same upgrade add nothing
+        if any(np.allclose(c["theta"], th, rtol=1e-4, atol=1e-6) for th in seen):
+            continue
+        seen.append(c["theta"])
+        H_c, K_c, R_c, t_c, X_c, *_ = upgrade(c["theta"])
+        alternatives.append(SelfCalibrationResult(
+            H=H_c, K=K_c[inv_perm], R=R_c[inv_perm], t=t_c[inv_perm], X=X_c,
+            focal=np.exp(prob.group_log_focal(c["theta"])) * f0_cam,
+            method=c["name"], reliable=False,
+            info=dict(method=c["name"], cost=c["cost"], ok=False)))
+    # An inconsistent projective reconstruction (e.g. a near-planar scene, whose projective
+    # frame is poorly fixed by the images) pulls every refinement into one wrong minimum.
+    # Unrefined upgrades for fixed focal lengths span the plausible range instead; the
+    # caller's metric BA then refines the focal length from the images.
+    for g in opt.fallback_focals:
+        p_g = _plane_given_focal(Pc, g)
+        if p_g is None:
+            continue
+        th = prob.initial_theta(p_g, g)
+        H_c, K_c, R_c, t_c, X_c, *_ = upgrade(th)
+        alternatives.append(SelfCalibrationResult(
+            H=H_c, K=K_c[inv_perm], R=R_c[inv_perm], t=t_c[inv_perm], X=X_c,
+            focal=np.exp(prob.group_log_focal(th)) * f0_cam,
+            method=f"fixed_focal:{g * f0[0]:.0f}px", reliable=False,
+            info=dict(method=f"fixed_focal:{g * f0[0]:.0f}px", ok=False)))
+    return alternatives
+
+
 # ---------------------------------------------------------------------------------------------
 
 
@@ -467,211 +745,30 @@ def self_calibrate(
         :class:`SelfCalibrationResult`.
     """
     opt = options or SelfCalibrationOptions()
-    P = np.asarray(P, dtype=float)
-    X = np.asarray(X, dtype=float)
-    n = P.shape[0]
-    if P.ndim != 3 or P.shape[1:] != (3, 4):
-        raise ValueError(f"P must be (n, 3, 4), got {P.shape}")
-    if X.ndim != 2 or X.shape[1] != 4:
-        raise ValueError(f"X must be (m, 4), got {X.shape}")
-    if n < 2:
-        raise ValueError("self-calibration needs at least 2 cameras")
-    sizes = np.asarray(image_sizes, dtype=float).reshape(n, 2)
-    pp = (sizes / 2.0) if principal_points is None else np.asarray(principal_points, float)
-    pp = pp.reshape(n, 2)
-    cam = np.arange(n) if camera_index is None else np.asarray(camera_index, dtype=int).ravel()
-    if cam.shape != (n,) or cam.min() < 0:
-        raise ValueError("camera_index must be (n,) non-negative ints")
-    n_cam = int(cam.max()) + 1
-    prior = np.full(n_cam, np.nan) if focal_prior is None else np.asarray(focal_prior, float)
-    prior = prior.ravel()
-    if prior.shape != (n_cam,):
-        raise ValueError(f"focal_prior must be ({n_cam},), got {prior.shape}")
-    if n < 3:
-        logger.warning("self-calibration from %d images is unreliable (needs >= 3)", n)
-    # the reference image (canonical frame P_ref = [I | 0]) is the most observed one: permute it
-    # to the front, undo at the end
-    ref = 0
-    obs = None
-    if obs_image_index is not None and obs_point_index is not None:
-        obs_i = np.asarray(obs_image_index, int)
-        obs = (obs_i, np.asarray(obs_point_index, int))
-        if obs_i.size:
-            ref = int(np.argmax(np.bincount(obs_i, minlength=n)))
-    perm = np.r_[ref, np.delete(np.arange(n), ref)]
-    inv_perm = np.argsort(perm)
+    P, X, sizes, pp, cam, n_cam, prior = _check_inputs(
+        P, X, principal_points, image_sizes, camera_index, focal_prior)
+    # the reference image is permuted to the front, undone at the end
+    ref, perm, inv_perm, obs = _reference_permutation(P.shape[0], obs_image_index,
+                                                      obs_point_index)
     P, sizes, pp, cam = P[perm], sizes[perm], pp[perm], cam[perm]
-    if obs is not None:
-        obs = (inv_perm[obs[0]], obs[1])
-
-    # 1. pre-normalisation by K0_i = [[f0, 0, u0], [0, f0, v0], [0, 0, 1]], f0 = max(w, h)
-    f0 = sizes.max(axis=1)
-    K0 = np.zeros((n, 3, 3))
-    K0[:, 0, 0] = K0[:, 1, 1] = f0
-    K0[:, :2, 2] = pp
-    K0[:, 2, 2] = 1.0
-    Pn = np.linalg.solve(K0, P)
-    Pn /= np.linalg.norm(Pn, axis=(1, 2), keepdims=True)
-    # focal priors in units of the group's f0 (f0 of its first image)
-    f0_cam = np.array([f0[cam == c][0] if np.any(cam == c) else np.nan for c in range(n_cam)])
-    with np.errstate(invalid="ignore", divide="ignore"):
-        log_prior = np.log(prior / f0_cam)
-
-    # canonical frame: A = [Pn_0; C_0ᵀ] so that Pn_0 A⁻¹ = [I | 0]
-    C0 = _null_vectors(Pn[:1])[0]
-    Afr = np.vstack([Pn[0], C0])
-    Ainv = np.linalg.inv(Afr)
-    Pc = Pn @ Ainv
-    Pc /= np.linalg.norm(Pc, axis=(1, 2), keepdims=True)
-    Pc[0] = np.hstack([np.eye(3), np.zeros((3, 1))])  # exact by construction up to rounding
-    Xc = X @ Afr.T  # points in the canonical frame
-
+    Pn, f0, f0_cam, log_prior = _prenormalise(P, sizes, pp, cam, n_cam, prior)
+    Pc, Xc, Ainv = _canonical_frame(Pn, X)
     prob = _Problem(Pc, cam, n_cam, log_prior, opt)
-
-    # 2. start values
-    starts: list[tuple[str, np.ndarray]] = []
-    Q = _linear_adq(Pc, opt.linear_soft_weight)
-    res = _plane_from_adq(Q)
-    if res is not None:
-        starts.append(("linear_adq", prob.initial_theta(*res)))
-    grid = np.geomspace(opt.focal_grid_min, opt.focal_grid_max, opt.focal_grid_size)
-    if np.isfinite(log_prior[cam[0]]):
-        grid = np.append(grid, np.exp(log_prior[cam[0]]))
-    for g in grid:
-        p = _plane_given_focal(Pc, g)
-        if p is not None:
-            starts.append((f"focal_grid:{g * f0[0]:.0f}px", prob.initial_theta(p, g)))
-    if not starts:
-        raise RuntimeError("self-calibration: no start value could be computed")
-    start_costs = np.array([0.5 * np.sum(prob.residuals(th) ** 2) for _, th in starts])
-    order = np.argsort(start_costs)
-    # always refine the linear ADQ starts, plus the best grid starts
-    chosen = [i for i in order if starts[i][0].startswith("linear")]
-    chosen += [i for i in order if i not in chosen][: opt.num_refined_candidates]
-
-    # 3. refine, evaluate cheirality, keep the best
-    candidates = []
-    for i in chosen:
-        name, th0 = starts[i]
-        try:
-            sol = least_squares(prob.residuals, th0, jac="2-point", method="trf",
-                                loss=opt.loss,
-                                max_nfev=opt.max_nfev, ftol=opt.ftol, xtol=opt.xtol,
-                                gtol=opt.gtol, x_scale="jac")
-        except (ValueError, np.linalg.LinAlgError) as e:  # pragma: no cover - defensive
-            logger.debug("self-calibration start %s failed: %s", name, e)
-            continue
-        Hc = prob.H(sol.x)
-        Pm = Pc @ Hc
-        Xm = np.linalg.solve(Hc, Xc.T).T
-        frac = _cheirality_fraction(Pm, Xm, obs)
-        frac = max(frac, 1.0 - frac)  # a reflection is free
-        candidates.append(dict(name=name, theta=sol.x, cost=float(sol.cost), nfev=int(sol.nfev),
-                               cheirality=frac, start_cost=float(start_costs[i])))
-    if not candidates:
-        raise RuntimeError("self-calibration: every refinement failed")
-    best_frac = max(c["cheirality"] for c in candidates)
-    ok = [c for c in candidates if c["cheirality"] >= best_frac - opt.cheirality_slack]
-    best = min(ok, key=lambda c: c["cost"])
+    starts, start_costs, chosen = _start_values(prob, Pc, f0, log_prior, opt)
+    candidates = _refine_candidates(prob, starts, start_costs, chosen, Pc, Xc, obs, opt)
+    best = _best_candidate(candidates, opt)
     theta = best["theta"]
 
-    # 4. assemble H in the input (pixel) frame, fix cheirality and the similarity gauge
     def upgrade(theta: np.ndarray):
-        """H, K, R, t, metric points, cheirality fraction, reflected?, scale of ``theta``."""
-        H = Ainv @ prob.H(theta)
-        H /= np.linalg.norm(H)
-        Pm = P @ H
-        Xh = np.linalg.solve(H, X.T).T
-        frac = _cheirality_fraction(Pm, Xh, obs)
-        reflected = frac < 0.5
-        if reflected:
-            H = H @ np.diag([-1.0, -1.0, -1.0, 1.0])
-            Pm = P @ H
-            Xh = np.linalg.solve(H, X.T).T
-            frac = _cheirality_fraction(Pm, Xh, obs)
-        K, R, t = decompose_cameras(Pm)
-        centres = -np.einsum("nji,nj->ni", R, t)
-        c_bar = centres.mean(axis=0)
-        d = float(np.median(np.linalg.norm(centres - c_bar, axis=1)))
-        if not np.isfinite(d) or d <= 0:
-            d = 1.0
-        S = np.eye(4)
-        S[:3, :3] *= d
-        S[:3, 3] = c_bar
-        H = H @ S
-        Pm = P @ H
-        K, R, t = decompose_cameras(Pm)
-        Xh = np.linalg.solve(H, X.T).T
-        with np.errstate(invalid="ignore", divide="ignore"):
-            scale = np.linalg.norm(Xh, axis=1)
-            at_inf = ~(np.abs(Xh[:, 3]) > opt.at_infinity_tol * scale)
-            Xm = Xh[:, :3] / Xh[:, 3:4]
-        Xm[at_inf | ~np.all(np.isfinite(Xh), axis=1)] = np.nan
-        return H, K, R, t, Xm, frac, reflected, d
+        return _upgrade(theta, prob, Ainv, P, X, obs, opt)
 
     H, K, R, t, Xm, frac, reflected, d = upgrade(theta)
     focal = np.exp(prob.group_log_focal(theta)) * f0_cam  # NaN for groups without images
-    fK = 0.5 * (K[:, 0, 0] + K[:, 1, 1])
-    r = prob.residuals(theta)
-    info = dict(
-        method=best["name"],
-        cost=best["cost"],
-        nfev=best["nfev"],
-        candidates=[{k: v for k, v in c.items() if k != "theta"} for c in candidates],
-        cheirality_fraction=frac,
-        reflected=bool(reflected),
-        rms_skew=float(np.sqrt(np.mean((K[:, 0, 1] / fK) ** 2))),
-        rms_aspect=float(np.sqrt(np.mean(((K[:, 0, 0] - K[:, 1, 1]) / fK) ** 2))),
-        rms_principal_point_px=float(np.sqrt(np.mean(np.sum((K[:, :2, 2] - pp) ** 2, axis=1)))),
-        residual_rms=float(np.sqrt(np.mean(r ** 2))),
-        scale_median_camera_distance=d,
-    )
-    logger.info("self-calibration: %s; %.1f %% of the observed points in front of their cameras%s; "
-                "calibration constraints fit to RMS %.2g (%s %g); started from %s",
-                _focal_text(focal), 100.0 * frac,
-                " (after mirroring the upgrade: its sign is arbitrary, this is expected)"
-                if reflected else "", info["residual_rms"],
-                "consistent: at most" if info["residual_rms"] <= opt.max_residual_rms else
-                "inconsistent: above", opt.max_residual_rms, _start_text(best["name"]))
-    info["reference_image_index"] = ref
-    info["ok"] = bool(info["residual_rms"] <= opt.max_residual_rms
-                      and frac >= opt.min_cheirality)
+    info = _diagnostics(best, candidates, K, pp, prob.residuals(theta), frac, reflected, d)
+    _judge(info, focal, frac, reflected, best["name"], ref, opt)
     if not info["ok"]:
-        logger.warning("self-calibration found no consistent metric upgrade (constraint "
-                       "residual RMS %.3g, %.0f %% of points in front): the projective "
-                       "reconstruction is probably inconsistent", info["residual_rms"],
-                       100 * frac)
-        # The other refined candidates, best first, for the caller to rank on the images
-        # (e.g. by a metric bundle adjustment on a few tracks).
-        alternatives = []
-        seen = [theta]
-        for c in sorted(candidates, key=lambda c: c["cost"]):
-            # refinements that converged to the same upgrade add nothing
-            if any(np.allclose(c["theta"], th, rtol=1e-4, atol=1e-6) for th in seen):
-                continue
-            seen.append(c["theta"])
-            H_c, K_c, R_c, t_c, X_c, *_ = upgrade(c["theta"])
-            alternatives.append(SelfCalibrationResult(
-                H=H_c, K=K_c[inv_perm], R=R_c[inv_perm], t=t_c[inv_perm], X=X_c,
-                focal=np.exp(prob.group_log_focal(c["theta"])) * f0_cam,
-                method=c["name"], reliable=False,
-                info=dict(method=c["name"], cost=c["cost"], ok=False)))
-        # An inconsistent projective reconstruction (e.g. a near-planar scene, whose projective
-        # frame is poorly fixed by the images) pulls every refinement into one wrong minimum.
-        # Unrefined upgrades for fixed focal lengths span the plausible range instead; the
-        # caller's metric BA then refines the focal length from the images.
-        for g in opt.fallback_focals:
-            p_g = _plane_given_focal(Pc, g)
-            if p_g is None:
-                continue
-            th = prob.initial_theta(p_g, g)
-            H_c, K_c, R_c, t_c, X_c, *_ = upgrade(th)
-            alternatives.append(SelfCalibrationResult(
-                H=H_c, K=K_c[inv_perm], R=R_c[inv_perm], t=t_c[inv_perm], X=X_c,
-                focal=np.exp(prob.group_log_focal(th)) * f0_cam,
-                method=f"fixed_focal:{g * f0[0]:.0f}px", reliable=False,
-                info=dict(method=f"fixed_focal:{g * f0[0]:.0f}px", ok=False)))
-        info["alternatives"] = alternatives
+        info["alternatives"] = _alternatives(candidates, theta, upgrade, prob, Pc, f0, f0_cam,
+                                             inv_perm, opt)
     return SelfCalibrationResult(H=H, K=K[inv_perm], R=R[inv_perm], t=t[inv_perm], X=Xm,
                                  focal=focal, method=best["name"], reliable=info["ok"],
                                  alternatives=list(info.get("alternatives", [])), info=info)

@@ -446,11 +446,8 @@ def read_database(
     return data
 
 
-def _read_tables(
-    conn: sqlite3.Connection, path: Path, schema: str, options: ReadOptions
-) -> DatabaseData:
-    problems: Counter = Counter()
-
+def _read_cameras(conn: sqlite3.Connection, problems: Counter) -> dict[int, Camera]:
+    """camera_id → :class:`Camera` of the ``cameras`` table (see :func:`_checked_camera`)."""
     cameras: dict[int, Camera] = {}
     for row in conn.execute(
         "SELECT camera_id, model, width, height, params, prior_focal_length FROM cameras"
@@ -463,7 +460,12 @@ def _read_tables(
         cam = _checked_camera(camera_id, *row[1:], problems=problems)
         if cam is not None:
             cameras[camera_id] = cam
+    return cameras
 
+
+def _read_images(conn: sqlite3.Connection, cameras: dict[int, Camera],
+                 problems: Counter) -> dict[int, Image]:
+    """image_id → :class:`Image` of the ``images`` table whose camera is in ``cameras``."""
     images: dict[int, Image] = {}
     for image_id, name, camera_id in conn.execute("SELECT image_id, name, camera_id FROM images"):
         try:
@@ -478,7 +480,16 @@ def _read_tables(
             name = f"image_{image_id}"
             problems["image without a name"] += 1
         images[image_id] = Image(image_id, name, camera_id)
+    return images
 
+
+def _read_keypoints(conn: sqlite3.Connection, cameras: dict[int, Camera],
+                    images: dict[int, Image], problems: Counter) -> dict[int, np.ndarray]:
+    """image_id → (n_kp, 2) float64 keypoint x, y in pixels of the ``keypoints`` table.
+
+    Only images in ``images`` with a keypoint; keypoints far outside the image (or not finite)
+    are damaged: NaN, never matched.
+    """
     keypoints: dict[int, np.ndarray] = {}
     for image_id, rows, cols, blob in conn.execute(
         "SELECT image_id, rows, cols, data FROM keypoints"
@@ -507,7 +518,94 @@ def _read_tables(
             problems["damaged keypoints (not finite or far outside the image)"] += int(bad.sum())
             xy[bad] = np.nan
         keypoints[image_id] = xy
+    return keypoints
 
+
+def _usable_matches(matches: np.ndarray, kp1: np.ndarray, kp2: np.ndarray,
+                    problems: Counter) -> np.ndarray:
+    """The (k, 2) inlier matches without indices out of range of ``kp1`` (n1, 2), ``kp2``
+    (n2, 2) and without matches to a damaged (NaN) keypoint, each dropped one counted."""
+    valid = (matches[:, 0] < kp1.shape[0]) & (matches[:, 1] < kp2.shape[0])
+    if not valid.all():
+        problems["match index out of range"] += int((~valid).sum())
+        matches = matches[valid]
+    finite = np.isfinite(kp1[matches[:, 0]]).all(axis=1) & \
+        np.isfinite(kp2[matches[:, 1]]).all(axis=1)
+    if not finite.all():
+        problems["match to a damaged keypoint"] += int((~finite).sum())
+        matches = matches[finite]
+    return matches
+
+
+def _unusable_F(F: np.ndarray | None, F_blob: object) -> str | None:
+    """Why the pair's 3×3 ``F`` cannot serve (missing, damaged, non-finite, rank < 2), or None."""
+    if F is None:
+        return "missing F" if F_blob is None else "damaged F"
+    if not np.all(np.isfinite(F)):
+        return "non-finite F"
+    norm = float(np.linalg.norm(F))
+    if not (np.isfinite(norm) and norm > 0.0):
+        return "rank-deficient F"
+    s = np.linalg.svd(F / norm, compute_uv=False)
+    if s[1] < 1e-12 * s[0]:
+        return "rank-deficient F"
+    return None
+
+
+def _checked_pair(id1: int, id2: int, rows: int, cols: int, blob: object, config: int,
+                  F_blob: object, images: dict[int, Image], keypoints: dict[int, np.ndarray],
+                  seen: set[tuple[int, int]], options: ReadOptions, excluded: Counter,
+                  problems: Counter) -> Pair | None:
+    """One verified two_view_geometries row as a :class:`Pair` (image_id1 < image_id2, its
+    ``seen`` entry added), or None with the reason counted in ``excluded`` / ``problems``."""
+    if id1 == id2:
+        excluded["pair of an image with itself"] += 1
+        return None
+    if id1 not in images or id2 not in images:
+        excluded["image not in the database"] += 1
+        return None
+    if config in options.exclude_configs or config not in CONFIG_NAMES:
+        excluded[f"config {CONFIG_NAMES.get(config, config)}"] += 1
+        return None
+    matches = _blob_array(blob, np.uint32, rows, cols)
+    if matches is None or cols != 2:
+        problems["match blob of the wrong size"] += 1
+        excluded["damaged inlier matches"] += 1
+        return None
+    F = _read_F(F_blob)
+    reverse = id1 > id2
+    if reverse:
+        # A pair_id computed as id2 * M + id1: the same pair seen from the other image.
+        problems["pair stored in reverse order (image_id1 > image_id2)"] += 1
+        id1, id2 = id2, id1
+        matches = matches[:, ::-1]
+        F = F.T.copy() if F is not None else None
+    if (id1, id2) in seen:
+        excluded["duplicate pair"] += 1
+        return None
+    kp1, kp2 = keypoints.get(id1), keypoints.get(id2)
+    if kp1 is None or kp2 is None:
+        excluded["image without keypoints"] += 1
+        return None
+    matches = _usable_matches(matches, kp1, kp2, problems)
+    reason = _unusable_F(F, F_blob)
+    if reason is not None:
+        excluded[reason] += 1
+        return None
+    if matches.shape[0] < options.min_num_inliers:
+        excluded[f"fewer than {options.min_num_inliers} inliers"] += 1
+        return None
+    seen.add((id1, id2))
+    return Pair(id1, id2, config, F, np.ascontiguousarray(matches))
+
+
+def _read_pairs(conn: sqlite3.Connection, images: dict[int, Image],
+                keypoints: dict[int, np.ndarray], options: ReadOptions, problems: Counter):
+    """The usable verified pairs of the ``two_view_geometries`` table, by pair_id.
+
+    Returns ``(pairs, num_verified, config_counts, excluded)``: the rows with inliers are
+    verified and counted by configuration; ``excluded`` counts the left-out ones by reason.
+    """
     pairs: list[Pair] = []
     seen: set[tuple[int, int]] = set()
     excluded: Counter = Counter()
@@ -530,65 +628,24 @@ def _read_tables(
         except ValueError:
             config = 0
         config_counts[CONFIG_NAMES.get(config, f"config {config}")] += 1
-        if id1 == id2:
-            excluded["pair of an image with itself"] += 1
-            continue
-        if id1 not in images or id2 not in images:
-            excluded["image not in the database"] += 1
-            continue
-        if config in options.exclude_configs or config not in CONFIG_NAMES:
-            excluded[f"config {CONFIG_NAMES.get(config, config)}"] += 1
-            continue
-        matches = _blob_array(blob, np.uint32, rows, cols)
-        if matches is None or cols != 2:
-            problems["match blob of the wrong size"] += 1
-            excluded["damaged inlier matches"] += 1
-            continue
-        F = _read_F(F_blob)
-        reverse = id1 > id2
-        if reverse:
-            # A pair_id computed as id2 * M + id1: the same pair seen from the other image.
-            problems["pair stored in reverse order (image_id1 > image_id2)"] += 1
-            id1, id2 = id2, id1
-            matches = matches[:, ::-1]
-            F = F.T.copy() if F is not None else None
-        if (id1, id2) in seen:
-            excluded["duplicate pair"] += 1
-            continue
-        kp1, kp2 = keypoints.get(id1), keypoints.get(id2)
-        if kp1 is None or kp2 is None:
-            excluded["image without keypoints"] += 1
-            continue
-        valid = (matches[:, 0] < kp1.shape[0]) & (matches[:, 1] < kp2.shape[0])
-        if not valid.all():
-            problems["match index out of range"] += int((~valid).sum())
-            matches = matches[valid]
-        finite = np.isfinite(kp1[matches[:, 0]]).all(axis=1) & \
-            np.isfinite(kp2[matches[:, 1]]).all(axis=1)
-        if not finite.all():
-            problems["match to a damaged keypoint"] += int((~finite).sum())
-            matches = matches[finite]
-        if F is None:
-            excluded["missing F" if F_blob is None else "damaged F"] += 1
-            continue
-        if not np.all(np.isfinite(F)):
-            excluded["non-finite F"] += 1
-            continue
-        norm = float(np.linalg.norm(F))
-        if not (np.isfinite(norm) and norm > 0.0):
-            excluded["rank-deficient F"] += 1
-            continue
-        s = np.linalg.svd(F / norm, compute_uv=False)
-        if s[1] < 1e-12 * s[0]:
-            excluded["rank-deficient F"] += 1
-            continue
-        if matches.shape[0] < options.min_num_inliers:
-            excluded[f"fewer than {options.min_num_inliers} inliers"] += 1
-            continue
-        seen.add((id1, id2))
-        pairs.append(Pair(id1, id2, config, F, np.ascontiguousarray(matches)))
+        pair = _checked_pair(id1, id2, rows, cols, blob, config, F_blob, images, keypoints,
+                             seen, options, excluded, problems)
+        if pair is not None:
+            pairs.append(pair)
     pairs.sort(key=lambda p: p.pair_id)
+    return pairs, num_verified, config_counts, excluded
 
+
+def _read_tables(
+    conn: sqlite3.Connection, path: Path, schema: str, options: ReadOptions
+) -> DatabaseData:
+    """The cameras, images, keypoints and usable verified pairs of an open database."""
+    problems: Counter = Counter()
+    cameras = _read_cameras(conn, problems)
+    images = _read_images(conn, cameras, problems)
+    keypoints = _read_keypoints(conn, cameras, images, problems)
+    pairs, num_verified, config_counts, excluded = _read_pairs(conn, images, keypoints, options,
+                                                               problems)
     return DatabaseData(
         path=path,
         schema=schema,

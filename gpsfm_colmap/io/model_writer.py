@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import UserError
-from ..log import logger
+from ..log import logger, quiet_pycolmap
 from ..signals import signals_deferred
 
 
@@ -130,3 +130,23 @@ def _write_projective(path: Path, cameras: dict[str, np.ndarray]) -> None:
                 "H gives P H ~ K [R | t] of the model's images)\n")
         for name, P in cameras.items():
             f.write(name + " " + " ".join(f"{v:.17g}" for v in np.asarray(P).ravel()) + "\n")
+
+
+def colour_points(recs: list, image_path: Path) -> None:
+    """Colour the points from the images found under ``image_path`` (cosmetic: a missing
+    image, or a folder without the images, gives one warning, never a lost model)."""
+    names = {rec.image(i).name for rec in recs for i in rec.reg_image_ids()}
+    found = {n for n in names if (image_path / n).is_file()}
+    if len(found) < len(names):
+        logger.warning("%d of %d images not found under %s%s", len(names) - len(found),
+                       len(names), image_path,
+                       "; the points are not coloured" if not found else
+                       "; their points keep the default colour")
+    if not found:
+        return
+    with quiet_pycolmap():   # COLMAP logs one line per unreadable image itself
+        for rec in recs:
+            try:
+                rec.extract_colors_for_all_images(str(image_path))
+            except Exception as e:  # colours are cosmetic; never lose a model for them
+                logger.warning("could not colour the points from %s: %s", image_path, e)

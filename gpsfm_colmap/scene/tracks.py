@@ -81,6 +81,29 @@ class Tracks:
         )
 
 
+def longest_tracks_per_view(obs_view: np.ndarray, obs_track: np.ndarray, n_tracks: int,
+                            per_view: int, use: np.ndarray | None = None) -> np.ndarray:
+    """(n_tracks,) bool: the union over views of each view's ``per_view`` longest tracks.
+
+    ``obs_view``, ``obs_track``: (n_obs,) view and track of each observation; ``use`` (n_obs,)
+    bool limits the observations counted (default all); ``per_view <= 0`` selects every track.
+    The cameras are over-determined by a few hundred well-spread tracks per image: the mapper's
+    projective core runs on these (its BA is the costly part), and the projective BA's warm-up
+    stages use them too.
+    """
+    if per_view <= 0:
+        return np.ones(n_tracks, bool)
+    if use is not None:
+        obs_view, obs_track = obs_view[use], obs_track[use]
+    length = np.bincount(obs_track, minlength=n_tracks)
+    order = np.lexsort((-length[obs_track], obs_view))  # by view, longest track first
+    v, t = obs_view[order], obs_track[order]
+    rank = np.arange(v.size) - np.searchsorted(v, v, side="left")
+    sel = np.zeros(n_tracks, bool)
+    sel[t[rank < per_view]] = True
+    return sel
+
+
 def build_tracks(
     keypoints: dict[int, np.ndarray], pairs: list[Pair], options: TrackOptions | None = None
 ) -> Tracks:
