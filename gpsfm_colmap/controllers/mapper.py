@@ -1,16 +1,22 @@
 """The mapper: a COLMAP database in, COLMAP sparse models out.
 
-Reads top to bottom like the guide's diagram::
+Reads top to bottom like the guide's diagram (``_run_mapper`` and ``reconstruct_component`` are
+the stage sequence; each stage is one call, timed once, with a typed result)::
 
-    read database (read-only)
-    -> EFNS F for every usable pair (COLMAP's F where EFNS does not converge), and the
-       matches it keeps (those within 3 σ̂ of its F: F is fitted again without the others)
-    -> tracks + view graph from the kept matches
-    -> per view-graph component: triplet cover -> ADMM -> projective cameras
-       -> triangulation -> projective BA                       (controllers.projective)
-    -> self-calibration (metric upgrade)                        (estimators.self_calibration)
-    -> pycolmap model + metric BA, track completion/filtering   (estimators.metric_ba)
-    -> write OUT/0, OUT/1, ... (largest first, each complete or absent)
+    read database (read-only) + pair filter                      read_stage
+    -> view-graph cleaning: wrong but self-consistent pairs out  processors.view_graph_cleaning
+    -> EFNS F for every usable pair, and the matches it keeps    refine_fundamental_matrices
+    -> conflict-aware tracks + view graph from the kept matches  scene.tracks, scene.view_graph
+    -> per view-graph component:
+       projective reconstruction (cover, ADMM, cameras, BA)      controllers.projective
+       -> self-calibration (metric upgrade)                      estimators.self_calibration
+       -> upgrade choice (when self-calibration is unreliable)   choose_upgrade
+          (-> once more from every triplet when none explains the images)
+       -> metric refinement (pycolmap BA, track completion)      estimators.metric_ba
+       -> verification against the verified pairs                processors.verification
+       -> metric ambiguity check (collinear centres)             metric_ambiguity
+    -> write OUT/0, OUT/1, ... (largest first, each complete or absent; a model that failed
+       verification only with write_unverified, and the run exits 3)
 """
 
 from __future__ import annotations
@@ -217,15 +223,236 @@ class MapperResult:
     cleaning: ViewGraphCleaningResult | None = None
 
 
-def _principal_point(cam) -> np.ndarray:
+@dataclass
+class ComponentProblem:
+    """One view-graph component, set up for the projective core (view index v = position in
+    ``image_ids``)."""
+
+    image_ids: np.ndarray  #: (n,) database image ids, sorted
+    F_hat: dict  #: (i, j) -> (3, 3) measured F_ij, the paper's convention x_iᵀ F_ij x_j = 0
+    weights: dict  #: (i, j) -> inlier count
+    tracks: Tracks  #: the component's tracks
+    obs_view: np.ndarray  #: (n_obs,) view index of each track observation
+    sizes: np.ndarray  #: (n, 2) image width, height
+    cameras: list  #: (n,) database Camera of each view
+    core: np.ndarray  #: (n_tracks,) bool: the tracks the projective core uses
+
+    @property
+    def core_obs(self) -> np.ndarray:
+        """(n_obs,) bool: observations of core tracks."""
+        return self.core[self.tracks.obs_track]
+
+    @property
+    def core_index(self) -> np.ndarray:
+        """(n_tracks,) index of each core track among the core tracks."""
+        return np.cumsum(self.core) - 1
+
+
+@dataclass
+class UpgradeCandidate:
+    method: str
+    explained: int  #: core observations within the filter threshold after a metric BA
+
+
+@dataclass
+class UpgradeChoice:
+    """Which metric upgrade the metric refinement starts from, and the evidence."""
+
+    K: np.ndarray  #: (r, 3, 3) of the registered views
+    R: np.ndarray  #: (r, 3, 3)
+    t: np.ndarray  #: (r, 3)
+    candidates: list[UpgradeCandidate] = field(default_factory=list)
+    chosen: int = 0
+    core_observations: int = 0
+    core_ba: dict | None = None  #: the metric BA on the core tracks of the chosen upgrade
+
+    @property
+    def explains_core(self) -> bool:
+        """More than half the core observations within the filter threshold: a wrong upgrade
+        explains a few per cent (entry-P10: ≤ 9 % against 61–89 %)."""
+        if not self.candidates:
+            return True
+        return self.candidates[self.chosen].explained >= 0.5 * self.core_observations
+
+
+@dataclass
+class MetricRefinementResult:
+    """The metric refinement of one component (pycolmap BA, track completion, registration)."""
+
+    reconstruction: Any  #: pycolmap.Reconstruction
+    rounds: list[dict]  #: per BA round: costs, iterations, filtered/completed/merged counts
+    final: dict  #: images, points, observations, mean reprojection error, focal per camera
+    deregistered_image_ids: list[int] = field(default_factory=list)
+    relocalized_image_ids: list[int] = field(default_factory=list)
+    registered_by_pose_ids: list[int] = field(default_factory=list)
+
+
+def reconstruct(
+    database_path: str | os.PathLike,
+    image_path: str | os.PathLike | None = None,
+    output_path: str | os.PathLike | None = None,
+    options: MapperOptions | None = None,
+    report_path: str | os.PathLike | None = None,
+) -> dict[int, Any]:
+    """Reconstruct a COLMAP database; returns ``{k: pycolmap.Reconstruction}`` (largest first).
+
+    ``output_path``, if given, receives ``output_path/k`` per model, each written completely or
+    not at all.  ``image_path`` only colours the points (it may be missing or hold no images).
+    The database is only read.
+    """
+    options = options or MapperOptions()
+    options.validate()
+    check_database_path(database_path)  # a wrong path fails before the output folder is made
+    if report_path is not None:
+        from ..report import require_matplotlib
+
+        require_matplotlib()  # a missing matplotlib fails before anything runs or is written
+    out = prepare_output_path(output_path, options.overwrite) if output_path else None
+    if report_path is not None:
+        from ..report import prepare_report_path
+
+        report_path = prepare_report_path(Path(report_path))  # fail now, not after the run
+    result = run_mapper(database_path, options)
+    # A model that fails verification is never returned or written as a success.
+    failed = [m for m in result.models if not m.verified]
+    kept = result.models if options.write_unverified else \
+        [m for m in result.models if m.verified]
+    recs = [m.reconstruction for m in kept]
+    for rec in recs:  # as COLMAP's mappers do: centred, camera centres spanning `extent` 10
+        rec.normalize()  # (the projective cameras are in their own frame: left as they are)
+    if image_path is not None and Path(image_path).is_dir():
+        colour_points(recs, Path(image_path))
+    from ..report import log_summary
+
+    log_summary(result, options.write_unverified)
+    if out is not None:
+        if not recs and not failed:
+            why = sorted({w for w in result.unplaced.values()})
+            raise UserError("No model could be reconstructed; nothing was written "
+                            f"(images not placed: {'; '.join(why[:3]) or 'none'}).")
+        projective = None
+        if options.write_projective:
+            projective = []
+            for m in kept:
+                names = {int(i): result.data.images[int(i)].name for i in m.image_ids}
+                projective.append({names[int(i)]: m.projective.P[v]
+                                   for v, i in enumerate(m.image_ids)
+                                   if m.projective.registered[v]})
+        if recs:
+            write_models(recs, out, binary=options.binary, projective=projective)
+    if report_path is not None:
+        from ..report import write_report
+
+        write_report(result, Path(report_path))
+    if failed:
+        raise UnverifiedModelError(_unverified_message(result, failed, options, out))
+    return dict(enumerate(recs))
+
+
+def run_mapper(
+    database_path: str | os.PathLike, options: MapperOptions | None = None
+) -> MapperResult:
+    """The whole pipeline without writing anything: database in, reconstructions out."""
+    with quiet_pycolmap():
+        return _run_mapper(database_path, options or MapperOptions())
+
+
+def _run_mapper(database_path: str | os.PathLike, options: MapperOptions) -> MapperResult:
+    """The stages in order; each is one call, timed and logged once."""
+    options.validate()
+    _seed_everything(options)
+    timer = StageTimer()
+    t_start = time.perf_counter()
+    with timer("read database"):                                    # 1. read (read-only)
+        data = read_stage(database_path, options)
+    cleaning = None
+    if options.clean_view_graph:
+        with timer("view-graph cleaning"):                          # 2. wrong pairs out
+            data, cleaning = view_graph_cleaning_stage(data, options)
+    with timer("EFNS fundamental matrices"):                        # 3. EFNS per pair
+        F, efns_summary = refine_fundamental_matrices(data, options)
+        pairs = pairs_for_tracks(data, efns_summary, options)
+    if not pairs:
+        raise UserError(f"None of the {len(data.pairs)} usable pairs keeps "
+                        f"{options.read.min_num_inliers} matches that fit its fundamental matrix.")
+    with timer("tracks and view graph"):                            # 4. tracks, view graph
+        tracks = build_tracks(data.keypoints, pairs, options.tracks)
+        graph = ViewGraph.from_pairs(pairs)
+    logger.info("%d tracks (mean length %.2f)", tracks.n_tracks,
+                float(tracks.lengths.mean()) if tracks.n_tracks else 0.0)
+    components, unplaced = select_components(graph, data, options)
+
+    models: list[ModelResult] = []
+    with tempfile.TemporaryDirectory(prefix="gpsfm_", ignore_cleanup_errors=True) as tmpdir:
+        # pycolmap's track completion reads a database: give it a private copy, never the user's.
+        # The copy holds only what the reader accepted (COLMAP's C++ reader must not meet
+        # damaged blobs).
+        database_copy = write_sanitized_copy(data, Path(tmpdir) / "database.db")
+        for k, comp in enumerate(progress(components, "components", unit="component")):
+            label = f"component {k + 1}/{len(components)}"
+            logger.info("%s: %d images", label, comp.size)
+            try:                                                    # 5.-9. per component
+                m = reconstruct_component(data, tracks, graph.subgraph(comp), F, options, timer,
+                                          database_copy)
+            except Exception as e:  # one component's failure must not cost the others
+                logger.warning("%s (%d images) failed: %s: %s; no model for it", label,
+                               comp.size, type(e).__name__, e,
+                               exc_info=logger.isEnabledFor(logging.DEBUG))
+                unplaced.update({int(i): f"its component failed ({type(e).__name__}: {e})"
+                                 for i in comp})
+                continue
+            why = "its component could not be reconstructed" if m is None else \
+                metric_ambiguity(m, data, options, label)
+            if why:
+                unplaced.update({int(i): why for i in comp})
+                continue
+            unplaced.update(m.unplaced)
+            models.append(m)
+    models.sort(key=lambda m: -m.reconstruction.num_reg_images())
+    timer.times["total"] = time.perf_counter() - t_start
+    return MapperResult(models, unplaced, timer.times, data, efns_summary, cleaning)
+
+
+def _seed_everything(options: MapperOptions) -> None:
+    """``options.seed`` reaches every random choice: pycolmap's RANSAC and triangulation."""
     import pycolmap
 
-    if cam.model_known:
-        c = pycolmap.Camera(model=cam.model, width=cam.width, height=cam.height, params=cam.params)
-        idx = list(c.principal_point_idxs())
-        if idx:
-            return np.array([c.params[i] for i in idx], dtype=np.float64)
-    return np.array([cam.width / 2.0, cam.height / 2.0])
+    pycolmap.set_random_seed(int(options.seed))
+    options.metric_ba.random_seed = int(options.seed)
+
+
+def read_stage(database_path: str | os.PathLike, options: MapperOptions) -> DatabaseData:
+    """The database, read-only, with the pairs whose matches disagree with their own F
+    filtered out; a user's mistake (nothing extracted, nothing matched) is one sentence."""
+    data = filter_pairs(read_database(database_path, options.read), options.pair_filter)
+    if not data.images:
+        raise UserError(f"Database {data.path} has no images; run colmap feature_extractor first.")
+    if not data.keypoints:
+        raise UserError(f"Database {data.path} has no keypoints; run colmap feature_extractor.")
+    if data.num_verified_pairs == 0:
+        raise UserError(f"Database {data.path} has no verified image pairs; "
+                        "run a colmap matcher (e.g. exhaustive_matcher) first.")
+    if not data.pairs:
+        reasons = ", ".join(f"{k}: {v}" for k, v in data.excluded.items())
+        raise UserError(f"None of the {data.num_verified_pairs} verified pairs can be used "
+                        f"({reasons}).")
+    return data
+
+
+def view_graph_cleaning_stage(data: DatabaseData, options: MapperOptions
+                              ) -> tuple[DatabaseData, ViewGraphCleaningResult]:
+    """The database's pairs without the suspects of processors.view_graph_cleaning."""
+    sizes = {i: (data.cameras[im.camera_id].width, data.cameras[im.camera_id].height)
+             for i, im in data.images.items() if im.camera_id in data.cameras}
+    result = clean_view_graph(data.pairs, data.keypoints, sizes, options.view_graph_cleaning)
+    result.image_names = {i: im.name for i, im in data.images.items()}
+    if result.suspects:
+        logger.info("view-graph cleaning: %d of %d pairs removed (the triplets through them "
+                    "contradict their matches: wrong but self-consistent pairs, e.g. repeated "
+                    "structure)%s", len(result.suspects), result.num_pairs,
+                    f"; {len(result.kept_for_connectivity)} such pairs kept to keep the view "
+                    "graph connected" if result.kept_for_connectivity else "")
+    return dataclasses.replace(data, pairs=list(result.kept)), result
 
 
 def refine_fundamental_matrices(
@@ -294,77 +521,85 @@ def pairs_for_tracks(data: DatabaseData, summary: dict, options: MapperOptions) 
     return out
 
 
-def centre_spread(rec: Any) -> float:
-    """σ2/σ1 of the registered images' centred camera centres: 0 when they lie on one line."""
-    C = np.array([rec.image(i).projection_center() for i in rec.reg_image_ids()], np.float64)
-    if len(C) < 3 or not np.all(np.isfinite(C)):
-        return 0.0
-    s = np.linalg.svd(C - C.mean(axis=0), compute_uv=False)
-    return float(s[1] / s[0]) if s[0] > 0 else 0.0
+def select_components(graph: ViewGraph, data: DatabaseData, options: MapperOptions
+                      ) -> tuple[list[np.ndarray], dict[int, str]]:
+    """The view-graph components to reconstruct (``min_model_size`` images or more), and why
+    every other image is not placed."""
+    components = graph.components()
+    logger.info("%d images, %d usable pairs, %d view-graph component(s): %s", len(data.images),
+                len(graph.pairs), len(components), " ".join(str(c.size) for c in components))
+    in_graph = set(graph.image_ids.tolist())
+    unplaced: dict[int, str] = {
+        i: ("it has no usable keypoints" if i not in data.keypoints else
+            "in no usable verified pair") for i in data.images if i not in in_graph
+    }
+    for c in components:
+        if c.size < options.min_model_size:
+            unplaced.update({int(i): f"its view-graph component has only {c.size} image(s) "
+                             f"(< {options.min_model_size})" for i in c})
+    big = [c for c in components if c.size >= options.min_model_size]
+    if not big:
+        raise UserError(f"No view-graph component has {options.min_model_size} or more images; "
+                        "this method needs image triplets (match more images).")
+    return big, unplaced
 
 
-@dataclass
-class ComponentProblem:
-    """One view-graph component, set up for the projective core (view index v = position in
-    ``image_ids``)."""
+def reconstruct_component(
+    data: DatabaseData, tracks: Tracks, graph: ViewGraph, F: dict[int, np.ndarray],
+    options: MapperOptions, timer: StageTimer, database_copy: Path | None,
+) -> ModelResult | None:
+    """One view-graph component, stage by stage:
 
-    image_ids: np.ndarray  #: (n,) database image ids, sorted
-    F_hat: dict  #: (i, j) -> (3, 3) measured F_ij, the paper's convention x_iᵀ F_ij x_j = 0
-    weights: dict  #: (i, j) -> inlier count
-    tracks: Tracks  #: the component's tracks
-    obs_view: np.ndarray  #: (n_obs,) view index of each track observation
-    sizes: np.ndarray  #: (n, 2) image width, height
-    cameras: list  #: (n,) database Camera of each view
-    core: np.ndarray  #: (n_tracks,) bool: the tracks the projective core uses
-
-    @property
-    def core_obs(self) -> np.ndarray:
-        """(n_obs,) bool: observations of core tracks."""
-        return self.core[self.tracks.obs_track]
-
-    @property
-    def core_index(self) -> np.ndarray:
-        """(n_tracks,) index of each core track among the core tracks."""
-        return np.cumsum(self.core) - 1
-
-
-@dataclass
-class UpgradeCandidate:
-    method: str
-    explained: int  #: core observations within the filter threshold after a metric BA
-
-
-@dataclass
-class UpgradeChoice:
-    """Which metric upgrade the metric refinement starts from, and the evidence."""
-
-    K: np.ndarray  #: (r, 3, 3) of the registered views
-    R: np.ndarray  #: (r, 3, 3)
-    t: np.ndarray  #: (r, 3)
-    candidates: list[UpgradeCandidate] = field(default_factory=list)
-    chosen: int = 0
-    core_observations: int = 0
-    core_ba: dict | None = None  #: the metric BA on the core tracks of the chosen upgrade
-
-    @property
-    def explains_core(self) -> bool:
-        """More than half the core observations within the filter threshold: a wrong upgrade
-        explains a few per cent (entry-P10: ≤ 9 % against 61–89 %)."""
-        if not self.candidates:
-            return True
-        return self.candidates[self.chosen].explained >= 0.5 * self.core_observations
-
-
-@dataclass
-class MetricRefinementResult:
-    """The metric refinement of one component (pycolmap BA, track completion, registration)."""
-
-    reconstruction: Any  #: pycolmap.Reconstruction
-    rounds: list[dict]  #: per BA round: costs, iterations, filtered/completed/merged counts
-    final: dict  #: images, points, observations, mean reprojection error, focal per camera
-    deregistered_image_ids: list[int] = field(default_factory=list)
-    relocalized_image_ids: list[int] = field(default_factory=list)
-    registered_by_pose_ids: list[int] = field(default_factory=list)
+    projective reconstruction -> self-calibration -> upgrade choice
+    (-> once more from every triplet when no upgrade explains the images)
+    -> metric refinement -> verification.
+    """
+    problem = component_problem(data, tracks, graph, F, options)
+    image_ids = problem.image_ids
+    attempts = projective_attempts(options)
+    for attempt, projective_options in enumerate(attempts):
+        with timer("projective reconstruction"):
+            proj = projective_stage(problem, projective_options)
+        if proj.registered.sum() < options.min_model_size:
+            logger.warning("component of %d images: only %d placed; no model", len(image_ids),
+                           int(proj.registered.sum()))
+            return None
+        with timer("self-calibration"):
+            sc = self_calibration_stage(problem, proj, data, options)
+        with timer("upgrade choice"):
+            choice = choose_upgrade(problem, proj, sc, data, options)
+        if choice.explains_core or attempt == len(attempts) - 1:
+            break
+        logger.warning("no metric upgrade explains half of the core observations (best %d of "
+                       "%d); building the projective reconstruction again from every valid "
+                       "triplet", choice.candidates[choice.chosen].explained,
+                       choice.core_observations)
+    with timer("metric refinement"):
+        try:
+            metric = metric_refinement_stage(problem, proj, choice, data, options,
+                                             database_copy)
+        except ValueError as e:  # nothing left to refine
+            logger.warning("component of %d images: metric refinement failed (%s); no model",
+                           len(image_ids), e)
+            return None
+    rec = metric.reconstruction
+    check = None
+    if options.verify:
+        with timer("verification"):
+            check = verify_and_repair(rec, graph.pairs, data, image_ids, database_copy,
+                                      metric_refinement_options(options), options)
+    unplaced = {int(image_ids[v]): why for v, why in proj.unplaced.items()}
+    for i in metric.registered_by_pose_ids + (check.replaced_image_ids if check else []):
+        unplaced.pop(int(i), None)
+    for i in metric.deregistered_image_ids:
+        unplaced[int(i)] = ("removed by the metric bundle adjustment (its camera did not fit "
+                            "the other images)")
+    for i in (check.removed_image_ids if check else []):
+        unplaced[int(i)] = ("its verified pairs contradict its placement, and absolute pose "
+                            "could not place it consistently")
+    if rec.num_reg_images() < options.min_model_size:
+        return None
+    return ModelResult(rec, image_ids, unplaced, proj, sc, metric, check, choice)
 
 
 def component_problem(data: DatabaseData, tracks: Tracks, graph: ViewGraph,
@@ -435,37 +670,6 @@ def self_calibration_stage(problem: ComponentProblem, proj, data: DatabaseData,
         logger.warning("self-calibration is unreliable for this component; the metric "
                        "bundle adjustment may not recover")
     return sc
-
-
-def _registered_position(proj) -> np.ndarray:
-    """(n,) position of each view among the registered views (-1: not registered)."""
-    reg = np.flatnonzero(proj.registered)
-    reg_pos = np.full(len(proj.registered), -1)
-    reg_pos[reg] = np.arange(reg.size)
-    return reg_pos
-
-
-def _registered_observations(problem: ComponentProblem, proj):
-    """Observations of the registered views: (mask (n_obs,), view among registered, track,
-    xy)."""
-    keep = proj.registered[problem.obs_view]
-    reg_pos = _registered_position(proj)
-    sub = problem.tracks
-    return keep, reg_pos[problem.obs_view[keep]], sub.obs_track[keep], sub.obs_xy[keep]
-
-
-def _build_metric(problem: ComponentProblem, proj, data: DatabaseData, K, R, t,
-                  max_err: float, in_core: np.ndarray | None = None):
-    """Tracks triangulated from metric cameras K [R | t] into a pycolmap reconstruction."""
-    keep, ov, ot, oxy = _registered_observations(problem, proj)
-    reg = np.flatnonzero(proj.registered)
-    sub = problem.tracks
-    X, ok = triangulate_metric(K, R, t, problem.sizes[reg], ov, ot, oxy, sub.n_tracks, max_err,
-                               obs_mask=in_core)
-    sel = np.flatnonzero(keep)[ok if in_core is None else ok & in_core]
-    return build_reconstruction(
-        data.cameras, data.images, data.keypoints, problem.image_ids[reg], K, R, t, X,
-        sub.obs_image_id[sel], sub.obs_point2D_idx[sel], sub.obs_track[sel])
 
 
 def choose_upgrade(problem: ComponentProblem, proj, sc, data: DatabaseData,
@@ -558,64 +762,6 @@ def metric_refinement_stage(problem: ComponentProblem, proj, choice: UpgradeChoi
     return result
 
 
-def reconstruct_component(
-    data: DatabaseData, tracks: Tracks, graph: ViewGraph, F: dict[int, np.ndarray],
-    options: MapperOptions, timer: StageTimer, database_copy: Path | None,
-) -> ModelResult | None:
-    """One view-graph component, stage by stage:
-
-    projective reconstruction -> self-calibration -> upgrade choice
-    (-> once more from every triplet when no upgrade explains the images)
-    -> metric refinement -> verification.
-    """
-    problem = component_problem(data, tracks, graph, F, options)
-    image_ids = problem.image_ids
-    attempts = projective_attempts(options)
-    for attempt, projective_options in enumerate(attempts):
-        with timer("projective reconstruction"):
-            proj = projective_stage(problem, projective_options)
-        if proj.registered.sum() < options.min_model_size:
-            logger.warning("component of %d images: only %d placed; no model", len(image_ids),
-                           int(proj.registered.sum()))
-            return None
-        with timer("self-calibration"):
-            sc = self_calibration_stage(problem, proj, data, options)
-        with timer("upgrade choice"):
-            choice = choose_upgrade(problem, proj, sc, data, options)
-        if choice.explains_core or attempt == len(attempts) - 1:
-            break
-        logger.warning("no metric upgrade explains half of the core observations (best %d of "
-                       "%d); building the projective reconstruction again from every valid "
-                       "triplet", choice.candidates[choice.chosen].explained,
-                       choice.core_observations)
-    with timer("metric refinement"):
-        try:
-            metric = metric_refinement_stage(problem, proj, choice, data, options,
-                                             database_copy)
-        except ValueError as e:  # nothing left to refine
-            logger.warning("component of %d images: metric refinement failed (%s); no model",
-                           len(image_ids), e)
-            return None
-    rec = metric.reconstruction
-    check = None
-    if options.verify:
-        with timer("verification"):
-            check = verify_and_repair(rec, graph.pairs, data, image_ids, database_copy,
-                                      metric_refinement_options(options), options)
-    unplaced = {int(image_ids[v]): why for v, why in proj.unplaced.items()}
-    for i in metric.registered_by_pose_ids + (check.replaced_image_ids if check else []):
-        unplaced.pop(int(i), None)
-    for i in metric.deregistered_image_ids:
-        unplaced[int(i)] = ("removed by the metric bundle adjustment (its camera did not fit "
-                            "the other images)")
-    for i in (check.removed_image_ids if check else []):
-        unplaced[int(i)] = ("its verified pairs contradict its placement, and absolute pose "
-                            "could not place it consistently")
-    if rec.num_reg_images() < options.min_model_size:
-        return None
-    return ModelResult(rec, image_ids, unplaced, proj, sc, metric, check, choice)
-
-
 def verify_and_repair(rec, pairs: list, data: DatabaseData, image_ids: np.ndarray,
                       database_copy: Path | None, metric_options: MetricBAOptions,
                       options: MapperOptions) -> VerificationStage:
@@ -667,135 +813,6 @@ def verify_and_repair(rec, pairs: list, data: DatabaseData, image_ids: np.ndarra
     return stage
 
 
-def run_mapper(
-    database_path: str | os.PathLike, options: MapperOptions | None = None
-) -> MapperResult:
-    """The whole pipeline without writing anything: database in, reconstructions out."""
-    with quiet_pycolmap():
-        return _run_mapper(database_path, options or MapperOptions())
-
-
-def _run_mapper(database_path: str | os.PathLike, options: MapperOptions) -> MapperResult:
-    """The stages in order; each is one call, timed and logged once."""
-    options.validate()
-    _seed_everything(options)
-    timer = StageTimer()
-    t_start = time.perf_counter()
-    with timer("read database"):                                    # 1. read (read-only)
-        data = read_stage(database_path, options)
-    cleaning = None
-    if options.clean_view_graph:
-        with timer("view-graph cleaning"):                          # 2. wrong pairs out
-            data, cleaning = view_graph_cleaning_stage(data, options)
-    with timer("EFNS fundamental matrices"):                        # 3. EFNS per pair
-        F, efns_summary = refine_fundamental_matrices(data, options)
-        pairs = pairs_for_tracks(data, efns_summary, options)
-    if not pairs:
-        raise UserError(f"None of the {len(data.pairs)} usable pairs keeps "
-                        f"{options.read.min_num_inliers} matches that fit its fundamental matrix.")
-    with timer("tracks and view graph"):                            # 4. tracks, view graph
-        tracks = build_tracks(data.keypoints, pairs, options.tracks)
-        graph = ViewGraph.from_pairs(pairs)
-    logger.info("%d tracks (mean length %.2f)", tracks.n_tracks,
-                float(tracks.lengths.mean()) if tracks.n_tracks else 0.0)
-    components, unplaced = select_components(graph, data, options)
-
-    models: list[ModelResult] = []
-    with tempfile.TemporaryDirectory(prefix="gpsfm_", ignore_cleanup_errors=True) as tmpdir:
-        # pycolmap's track completion reads a database: give it a private copy, never the user's.
-        # The copy holds only what the reader accepted (COLMAP's C++ reader must not meet
-        # damaged blobs).
-        database_copy = write_sanitized_copy(data, Path(tmpdir) / "database.db")
-        for k, comp in enumerate(progress(components, "components", unit="component")):
-            label = f"component {k + 1}/{len(components)}"
-            logger.info("%s: %d images", label, comp.size)
-            try:                                                    # 5.-9. per component
-                m = reconstruct_component(data, tracks, graph.subgraph(comp), F, options, timer,
-                                          database_copy)
-            except Exception as e:  # one component's failure must not cost the others
-                logger.warning("%s (%d images) failed: %s: %s; no model for it", label,
-                               comp.size, type(e).__name__, e,
-                               exc_info=logger.isEnabledFor(logging.DEBUG))
-                unplaced.update({int(i): f"its component failed ({type(e).__name__}: {e})"
-                                 for i in comp})
-                continue
-            why = "its component could not be reconstructed" if m is None else \
-                metric_ambiguity(m, data, options, label)
-            if why:
-                unplaced.update({int(i): why for i in comp})
-                continue
-            unplaced.update(m.unplaced)
-            models.append(m)
-    models.sort(key=lambda m: -m.reconstruction.num_reg_images())
-    timer.times["total"] = time.perf_counter() - t_start
-    return MapperResult(models, unplaced, timer.times, data, efns_summary, cleaning)
-
-
-def view_graph_cleaning_stage(data: DatabaseData, options: MapperOptions
-                              ) -> tuple[DatabaseData, ViewGraphCleaningResult]:
-    """The database's pairs without the suspects of processors.view_graph_cleaning."""
-    sizes = {i: (data.cameras[im.camera_id].width, data.cameras[im.camera_id].height)
-             for i, im in data.images.items() if im.camera_id in data.cameras}
-    result = clean_view_graph(data.pairs, data.keypoints, sizes, options.view_graph_cleaning)
-    result.image_names = {i: im.name for i, im in data.images.items()}
-    if result.suspects:
-        logger.info("view-graph cleaning: %d of %d pairs removed (the triplets through them "
-                    "contradict their matches: wrong but self-consistent pairs, e.g. repeated "
-                    "structure)%s", len(result.suspects), result.num_pairs,
-                    f"; {len(result.kept_for_connectivity)} such pairs kept to keep the view "
-                    "graph connected" if result.kept_for_connectivity else "")
-    return dataclasses.replace(data, pairs=list(result.kept)), result
-
-
-def _seed_everything(options: MapperOptions) -> None:
-    """``options.seed`` reaches every random choice: pycolmap's RANSAC and triangulation."""
-    import pycolmap
-
-    pycolmap.set_random_seed(int(options.seed))
-    options.metric_ba.random_seed = int(options.seed)
-
-
-def read_stage(database_path: str | os.PathLike, options: MapperOptions) -> DatabaseData:
-    """The database, read-only, with the pairs whose matches disagree with their own F
-    filtered out; a user's mistake (nothing extracted, nothing matched) is one sentence."""
-    data = filter_pairs(read_database(database_path, options.read), options.pair_filter)
-    if not data.images:
-        raise UserError(f"Database {data.path} has no images; run colmap feature_extractor first.")
-    if not data.keypoints:
-        raise UserError(f"Database {data.path} has no keypoints; run colmap feature_extractor.")
-    if data.num_verified_pairs == 0:
-        raise UserError(f"Database {data.path} has no verified image pairs; "
-                        "run a colmap matcher (e.g. exhaustive_matcher) first.")
-    if not data.pairs:
-        reasons = ", ".join(f"{k}: {v}" for k, v in data.excluded.items())
-        raise UserError(f"None of the {data.num_verified_pairs} verified pairs can be used "
-                        f"({reasons}).")
-    return data
-
-
-def select_components(graph: ViewGraph, data: DatabaseData, options: MapperOptions
-                      ) -> tuple[list[np.ndarray], dict[int, str]]:
-    """The view-graph components to reconstruct (``min_model_size`` images or more), and why
-    every other image is not placed."""
-    components = graph.components()
-    logger.info("%d images, %d usable pairs, %d view-graph component(s): %s", len(data.images),
-                len(graph.pairs), len(components), " ".join(str(c.size) for c in components))
-    in_graph = set(graph.image_ids.tolist())
-    unplaced: dict[int, str] = {
-        i: ("it has no usable keypoints" if i not in data.keypoints else
-            "in no usable verified pair") for i in data.images if i not in in_graph
-    }
-    for c in components:
-        if c.size < options.min_model_size:
-            unplaced.update({int(i): f"its view-graph component has only {c.size} image(s) "
-                             f"(< {options.min_model_size})" for i in c})
-    big = [c for c in components if c.size >= options.min_model_size]
-    if not big:
-        raise UserError(f"No view-graph component has {options.min_model_size} or more images; "
-                        "this method needs image triplets (match more images).")
-    return big, unplaced
-
-
 def metric_ambiguity(m: ModelResult, data: DatabaseData, options: MapperOptions,
                      label: str) -> str:
     """Why the model must not be written (its camera centres lie on one line, as in a
@@ -817,68 +834,6 @@ def metric_ambiguity(m: ModelResult, data: DatabaseData, options: MapperOptions,
             "ambiguous without a focal prior")
 
 
-def reconstruct(
-    database_path: str | os.PathLike,
-    image_path: str | os.PathLike | None = None,
-    output_path: str | os.PathLike | None = None,
-    options: MapperOptions | None = None,
-    report_path: str | os.PathLike | None = None,
-) -> dict[int, Any]:
-    """Reconstruct a COLMAP database; returns ``{k: pycolmap.Reconstruction}`` (largest first).
-
-    ``output_path``, if given, receives ``output_path/k`` per model, each written completely or
-    not at all.  ``image_path`` only colours the points (it may be missing or hold no images).
-    The database is only read.
-    """
-    options = options or MapperOptions()
-    options.validate()
-    check_database_path(database_path)  # a wrong path fails before the output folder is made
-    if report_path is not None:
-        from ..report import require_matplotlib
-
-        require_matplotlib()  # a missing matplotlib fails before anything runs or is written
-    out = prepare_output_path(output_path, options.overwrite) if output_path else None
-    if report_path is not None:
-        from ..report import prepare_report_path
-
-        report_path = prepare_report_path(Path(report_path))  # fail now, not after the run
-    result = run_mapper(database_path, options)
-    # A model that fails verification is never returned or written as a success.
-    failed = [m for m in result.models if not m.verified]
-    kept = result.models if options.write_unverified else \
-        [m for m in result.models if m.verified]
-    recs = [m.reconstruction for m in kept]
-    for rec in recs:  # as COLMAP's mappers do: centred, camera centres spanning `extent` 10
-        rec.normalize()  # (the projective cameras are in their own frame: left as they are)
-    if image_path is not None and Path(image_path).is_dir():
-        colour_points(recs, Path(image_path))
-    from ..report import log_summary
-
-    log_summary(result, options.write_unverified)
-    if out is not None:
-        if not recs and not failed:
-            why = sorted({w for w in result.unplaced.values()})
-            raise UserError("No model could be reconstructed; nothing was written "
-                            f"(images not placed: {'; '.join(why[:3]) or 'none'}).")
-        projective = None
-        if options.write_projective:
-            projective = []
-            for m in kept:
-                names = {int(i): result.data.images[int(i)].name for i in m.image_ids}
-                projective.append({names[int(i)]: m.projective.P[v]
-                                   for v, i in enumerate(m.image_ids)
-                                   if m.projective.registered[v]})
-        if recs:
-            write_models(recs, out, binary=options.binary, projective=projective)
-    if report_path is not None:
-        from ..report import write_report
-
-        write_report(result, Path(report_path))
-    if failed:
-        raise UnverifiedModelError(_unverified_message(result, failed, options, out))
-    return dict(enumerate(recs))
-
-
 def _unverified_message(result: MapperResult, failed: list[ModelResult],
                         options: MapperOptions, out: Path | None) -> str:
     """One sentence per failed model: what disagrees, and whether it was written."""
@@ -892,3 +847,54 @@ def _unverified_message(result: MapperResult, failed: list[ModelResult],
         parts.append(f"a model of {n} images failed verification and was {fate}: "
                      f"{m.verification.final.describe(names, max_items=3)}")
     return "; ".join(parts) + "."
+
+
+def _principal_point(cam) -> np.ndarray:
+    import pycolmap
+
+    if cam.model_known:
+        c = pycolmap.Camera(model=cam.model, width=cam.width, height=cam.height, params=cam.params)
+        idx = list(c.principal_point_idxs())
+        if idx:
+            return np.array([c.params[i] for i in idx], dtype=np.float64)
+    return np.array([cam.width / 2.0, cam.height / 2.0])
+
+
+def centre_spread(rec: Any) -> float:
+    """σ2/σ1 of the registered images' centred camera centres: 0 when they lie on one line."""
+    C = np.array([rec.image(i).projection_center() for i in rec.reg_image_ids()], np.float64)
+    if len(C) < 3 or not np.all(np.isfinite(C)):
+        return 0.0
+    s = np.linalg.svd(C - C.mean(axis=0), compute_uv=False)
+    return float(s[1] / s[0]) if s[0] > 0 else 0.0
+
+
+def _registered_position(proj) -> np.ndarray:
+    """(n,) position of each view among the registered views (-1: not registered)."""
+    reg = np.flatnonzero(proj.registered)
+    reg_pos = np.full(len(proj.registered), -1)
+    reg_pos[reg] = np.arange(reg.size)
+    return reg_pos
+
+
+def _registered_observations(problem: ComponentProblem, proj):
+    """Observations of the registered views: (mask (n_obs,), view among registered, track,
+    xy)."""
+    keep = proj.registered[problem.obs_view]
+    reg_pos = _registered_position(proj)
+    sub = problem.tracks
+    return keep, reg_pos[problem.obs_view[keep]], sub.obs_track[keep], sub.obs_xy[keep]
+
+
+def _build_metric(problem: ComponentProblem, proj, data: DatabaseData, K, R, t,
+                  max_err: float, in_core: np.ndarray | None = None):
+    """Tracks triangulated from metric cameras K [R | t] into a pycolmap reconstruction."""
+    keep, ov, ot, oxy = _registered_observations(problem, proj)
+    reg = np.flatnonzero(proj.registered)
+    sub = problem.tracks
+    X, ok = triangulate_metric(K, R, t, problem.sizes[reg], ov, ot, oxy, sub.n_tracks, max_err,
+                               obs_mask=in_core)
+    sel = np.flatnonzero(keep)[ok if in_core is None else ok & in_core]
+    return build_reconstruction(
+        data.cameras, data.images, data.keypoints, problem.image_ids[reg], K, R, t, X,
+        sub.obs_image_id[sel], sub.obs_point2D_idx[sel], sub.obs_track[sel])
