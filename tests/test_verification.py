@@ -174,3 +174,34 @@ def test_failed_model_is_not_written_and_exits_3(scene, tmp_path):
     assert r.returncode == 3, r.stderr[-2000:]
     assert pycolmap.Reconstruction(str(tmp_path / "c" / "0")).num_reg_images() == 12
     assert sha256(db) == before
+
+
+def test_strong_pair_that_disagrees_fails_the_model(scene):
+    """A pair as strong as its images' best whose matches the model misses by a few pixels
+    fails the model (a bent model: the pair is right, the cameras are not); the same pair with
+    wrong matches (far from every epipolar line: the pair is wrong, not the model) does not,
+    and neither does a weak pair that disagrees."""
+    import dataclasses
+
+    _, truth, data = scene
+    rng = np.random.default_rng(0)
+    p0 = max(data.pairs, key=lambda p: p.num_inliers)
+    a, b = p0.image_id1, p0.image_id2
+    n_b = len(data.keypoints[b])
+    # image b's keypoints twice: the second copy shifted by 12 px in x and y, seen only by p0
+    kp = dict(data.keypoints)
+    kp[b] = np.concatenate([data.keypoints[b], data.keypoints[b] + 12.0])
+
+    def check(matches):
+        pairs = [dataclasses.replace(p, matches=matches.astype(np.uint32)) if p is p0 else p
+                 for p in data.pairs]
+        return verify_model(truth, pairs, kp)
+
+    bent = check(np.c_[p0.matches[:, 0], p0.matches[:, 1] + n_b])
+    assert not bent.passed and not bent.failed_image_ids
+    assert [(c.image_id1, c.image_id2) for c in bent.strong_disagreeing_pairs] == [(a, b)]
+    assert {a, b} <= set(bent.suspect_image_ids)
+    wrong = check(np.c_[p0.matches[:, 0], rng.integers(0, n_b, p0.num_inliers)])
+    assert wrong.passed and not wrong.strong_disagreeing_pairs
+    weak = check(np.c_[p0.matches[:20, 0], p0.matches[:20, 1] + n_b])
+    assert weak.passed and len(weak.disagreeing_pairs) == 1

@@ -57,6 +57,18 @@ class VerificationOptions:
     min_verified_fraction: float = 0.5
     #: Pairs with fewer matches are not counted (their agreement is noise).
     min_pair_matches: int = 15
+    #: A disagreeing pair is *strong* when it has at least this fraction of the matches of the
+    #: strongest pair of each of its two images.  A right model is contradicted only by weak
+    #: pairs (castle-P30's 153 wrong pairs have at most 86 matches, its images' strongest pairs
+    #: ~2000); a model bent as a whole — a wrong focal length on a critical motion such as one
+    #: straight flight line — is contradicted by strong pairs between neighbours, even where
+    #: most matches still agree.  A model with a strong disagreeing pair fails.
+    strong_pair_fraction: float = 0.5
+    #: ... when the pair's matches still lie near the model's epipolar lines (median Sampson
+    #: distance at most this, px): a bent model misses a strong pair by a few pixels (6–12 px
+    #: on a strip with a wrong focal length), a wrong pair — repeated structure, a corrupted F —
+    #: by tens to hundreds (55–380 px), and then it is the pair that is wrong, not the model.
+    strong_pair_max_error_px: float = 20.0
 
 
 @dataclass
@@ -106,11 +118,17 @@ class VerificationResult:
     #: Images of the model that were checked (those with a pose and a pair).
     num_images: int
     options: VerificationOptions
+    #: Disagreeing pairs between verified images with at least ``strong_pair_fraction`` of the
+    #: matches of the strongest pair of each of their images, whose matches the model misses
+    #: by at most ``strong_pair_max_error_px`` (median): the signs of a bent model.
+    strong_disagreeing_pairs: list[PairCheck] = field(default_factory=list)
 
     @property
     def passed(self) -> bool:
-        """No image failed, and the model as a whole is supported by its pairs."""
-        return not self.failed_image_ids and self.model_supported
+        """No image failed, no strong pair contradicts the model, and the model as a whole is
+        supported by its pairs."""
+        return (not self.failed_image_ids and not self.strong_disagreeing_pairs
+                and self.model_supported)
 
     @property
     def model_supported(self) -> bool:
@@ -123,9 +141,11 @@ class VerificationResult:
 
     @property
     def suspect_image_ids(self) -> list[int]:
-        """Failed images, and verified ones whose pairs mostly disagree (most first)."""
+        """Failed images, the images of strong disagreeing pairs, and verified ones whose pairs
+        mostly disagree (most disagreeing first)."""
+        strong = {i for c in self.strong_disagreeing_pairs for i in (c.image_id1, c.image_id2)}
         extra = [i for i, im in self.images.items() if i not in self.failed_image_ids
-                 and im.disagreement > self.options.max_image_disagreement]
+                 and (im.disagreement > self.options.max_image_disagreement or i in strong)]
         return self.failed_image_ids + sorted(extra, key=lambda i: -self.images[i].disagreement)
 
     @property
@@ -145,6 +165,13 @@ class VerificationResult:
             more = len(self.failed_image_ids) - max_items
             parts.append(f"images no verified triplet supports: {shown}"
                          + (f" and {more} more" if more > 0 else ""))
+        strong = self.strong_disagreeing_pairs[:max_items]
+        if strong:
+            parts.append("pairs as strong as their images' best that contradict it (the model "
+                         "is bent as a whole, e.g. a wrong focal length): " + ", ".join(
+                             f"{names.get(p.image_id1, p.image_id1)}–"
+                             f"{names.get(p.image_id2, p.image_id2)} ({p.num_matches} matches, "
+                             f"{100 * p.agreement:.0f} % agree)" for p in strong))
         bad = self.disagreeing_pairs[:max_items]
         if bad:
             parts.append("strongest disagreeing pairs: " + ", ".join(
@@ -259,8 +286,17 @@ def verify_model(rec, pairs, keypoints: dict[int, np.ndarray],
                     key=lambda i: -images[i].disagreement)
     total = sum(c.num_matches for c in checks)
     agreed = sum(c.num_matches * c.agreement for c in checks)
+    strongest = {i: max(c.num_matches for c in cs) for i, cs in by_image.items()}
+    # (a pair with a failed image is explained by that image: it is re-placed or removed)
+    failed_set = set(failed)
+    strong = sorted((c for c in checks if c.agreement < options.min_pair_agreement
+                     and c.image_id1 not in failed_set and c.image_id2 not in failed_set
+                     and c.median_error_px <= options.strong_pair_max_error_px
+                     and c.num_matches >= options.strong_pair_fraction
+                     * min(strongest[c.image_id1], strongest[c.image_id2])),
+                    key=lambda c: -c.num_matches)
     return VerificationResult(checks, images, agreed / total if total else 0.0, failed,
-                              len(images), options)
+                              len(images), options, strong)
 
 
 def _grow(verified: set[int], by_image: dict[int, list[PairCheck]], min_agreement: float
