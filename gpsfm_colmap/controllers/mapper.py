@@ -139,9 +139,12 @@ class MapperOptions:
     #: Components with fewer images are not reconstructed (a triplet needs 3).
     min_model_size: int = 3
     #: A model whose camera centres lie on one line (second / first singular value of the
-    #: centred centres below this: a forward-moving sequence) has an ambiguous metric upgrade;
-    #: without a focal-length prior it is not written (its images are reported as not placed).
-    min_centre_spread: float = 0.01
+    #: centred centres below this: a forward-moving sequence, one straight flight line) has an
+    #: ambiguous metric upgrade; without a focal-length prior it is not written (its images are
+    #: reported as not placed).  One flight line of 30 images with 1.5 m of jitter has a spread
+    #: of about 0.01 and self-calibrates to a focal length 5–26 % off (cameras degrees off, yet
+    #: consistent with their pairs); the Strecha arcs and courtyard have 0.14–0.80.
+    min_centre_spread: float = 0.05
     #: Replace models already in the output folder.
     overwrite: bool = False
     #: Also write each model's projective cameras as ``projective_cameras.txt``.
