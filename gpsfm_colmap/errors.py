@@ -17,8 +17,15 @@ class UnverifiedModelError(Exception):
     """A reconstructed model disagrees with the verified pairs it came from.
 
     Raised after the verified models were written (and, with ``write_unverified``, the failed
-    ones too); the CLI reports it in one sentence with exit code 3.
+    ones too); the CLI reports it in one sentence with exit code 3.  ``models`` holds what
+    ``reconstruct`` would have returned (``{k: pycolmap.Reconstruction}``, the models that
+    passed, and with ``write_unverified`` the others), ``result`` the whole MapperResult.
     """
+
+    def __init__(self, message: str, models: dict | None = None, result: object = None):
+        super().__init__(message)
+        self.models = models or {}
+        self.result = result
 
 
 class Interrupted(KeyboardInterrupt):

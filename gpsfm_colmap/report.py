@@ -139,7 +139,8 @@ def images_not_placed(result: MapperResult) -> dict[int, str]:
             for i in m.verification.removed_image_ids:
                 reasons.setdefault(int(i), "removed by the verification (its verified pairs "
                                            "contradict its placement)")
-        placed.update(int(i) for i in m.reconstruction.reg_image_ids())
+        if m.written:  # a model that failed verification and was not written places nothing
+            placed.update(int(i) for i in m.reconstruction.reg_image_ids())
     if result.models:
         for i in result.data.images:
             if int(i) not in placed:
@@ -975,7 +976,7 @@ def log_summary(result: MapperResult, write_unverified: bool = False) -> None:
     for m in result.models:
         rec = m.reconstruction
         focals = sorted({round(mean_focal_length(c), 1) for c in rec.cameras.values()})
-        if m.verified or write_unverified:
+        if m.written and (m.verified or write_unverified):
             label = f"model {k}"
             k += 1
         else:

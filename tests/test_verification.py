@@ -158,9 +158,18 @@ def test_failed_model_is_not_written_and_exits_3(scene, tmp_path):
     before = sha256(db)
     # a threshold no match can meet: every pair disagrees with the model
     strict = MapperOptions(verification=VerificationOptions(max_epipolar_error_px=1e-9))
-    with pytest.raises(UnverifiedModelError, match="failed verification"):
+    with pytest.raises(UnverifiedModelError, match="failed verification") as err:
         reconstruct(db, output_path=tmp_path / "a", options=strict)
     assert not any((tmp_path / "a").iterdir())
+    # nothing returned as a success; the failed model's images are reported as not placed
+    assert err.value.models == {}
+    (m,) = err.value.result.models
+    assert not m.written
+    assert all(err.value.result.unplaced[i] == "its model failed verification and was not "
+               "written" for i in m.reconstruction.reg_image_ids())
+    from gpsfm_colmap.report import images_not_placed
+
+    assert set(images_not_placed(err.value.result)) >= set(m.reconstruction.reg_image_ids())
     cmd = [sys.executable, "-m", "gpsfm_colmap", "mapper", "--database_path", str(db),
            "--output_path", str(tmp_path / "b"), "--verify_max_epipolar_error", "1e-9"]
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)

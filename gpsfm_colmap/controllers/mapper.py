@@ -192,6 +192,9 @@ class ModelResult:
     metric: "MetricRefinementResult | None" = None
     verification: "VerificationStage | None" = None
     upgrade: "UpgradeChoice | None" = None
+    #: Written to / returned by ``reconstruct`` (False: it failed verification and
+    #: ``write_unverified`` is off; its images are then in ``MapperResult.unplaced``).
+    written: bool = True
 
     @property
     def verified(self) -> bool:
@@ -209,6 +212,8 @@ class VerificationStage:
     replaced_image_ids: list[int] = field(default_factory=list)
     #: Images that failed and were taken out of the model.
     removed_image_ids: list[int] = field(default_factory=list)
+    #: Other images the repair's BA round removed (bogus camera or too few observations).
+    deregistered_image_ids: list[int] = field(default_factory=list)
     seconds: float = 0.0
 
     @property
@@ -318,8 +323,12 @@ def reconstruct(
     result = run_mapper(database_path, options)
     # A model that fails verification is never returned or written as a success.
     failed = [m for m in result.models if not m.verified]
-    kept = result.models if options.write_unverified else \
-        [m for m in result.models if m.verified]
+    for m in failed:
+        m.written = options.write_unverified
+        if not m.written:  # its images are in no model the user gets
+            result.unplaced.update({int(i): "its model failed verification and was not written"
+                                    for i in m.reconstruction.reg_image_ids()})
+    kept = [m for m in result.models if m.written]
     recs = [m.reconstruction for m in kept]
     for rec in recs:  # as COLMAP's mappers do: centred, camera centres spanning `extent` 10
         rec.normalize()  # (the projective cameras are in their own frame: left as they are)
@@ -347,8 +356,9 @@ def reconstruct(
         from ..report import write_report
 
         write_report(result, Path(report_path))
-    if failed:
-        raise UnverifiedModelError(_unverified_message(result, failed, options, out))
+    if failed:  # the models that passed (and, with write_unverified, the others) go with it
+        raise UnverifiedModelError(_unverified_message(result, failed, options, out),
+                                   models=dict(enumerate(recs)), result=result)
     return dict(enumerate(recs))
 
 
@@ -597,6 +607,9 @@ def reconstruct_component(
     for i in metric.deregistered_image_ids:
         unplaced[int(i)] = ("removed by the metric bundle adjustment (its camera did not fit "
                             "the other images)")
+    for i in (check.deregistered_image_ids if check else []):
+        unplaced[int(i)] = ("removed by the metric bundle adjustment after the verification's "
+                            "repair (its camera did not fit the other images)")
     for i in (check.removed_image_ids if check else []):
         unplaced[int(i)] = ("its verified pairs contradict its placement, and absolute pose "
                             "could not place it consistently")
@@ -795,11 +808,15 @@ def verify_and_repair(rec, pairs: list, data: DatabaseData, image_ids: np.ndarra
     placed = register_missing_images(rec, image_ids, db, metric_options,
                                      options.register_min_inliers, candidates=failed)
     if placed:
-        metric_refinement(rec, dataclasses.replace(
+        info = metric_refinement(rec, dataclasses.replace(
             metric_options, num_rounds=1, triangulate_first=True, extra_params_from_round=0),
             database_path=db)
+        stage.deregistered_image_ids = [int(i) for i in info["deregistered_image_ids"]
+                                        if int(i) not in failed]
     final = verify_model(rec, pairs, data.keypoints, options.verification)
-    still = [i for i in final.failed_image_ids]
+    # A model the repair shows to be unsupported as a whole fails as it is: trimming it down to
+    # the images that still agree would measure the majority against a shrunken model.
+    still = list(final.failed_image_ids) if final.model_supported else []
     if still:
         deregister_images(rec, still)
         final = verify_model(rec, pairs, data.keypoints, options.verification)
@@ -845,8 +862,9 @@ def _unverified_message(result: MapperResult, failed: list[ModelResult],
     for m in failed:
         n = m.reconstruction.num_reg_images()
         fate = ("written anyway (--write_unverified 1)" if options.write_unverified and out
-                else "returned anyway" if options.write_unverified
-                else "not written (--write_unverified 1 writes it)")
+                else "returned anyway (in the exception's models)" if options.write_unverified
+                else "not written (--write_unverified 1 writes it)" if out
+                else "not returned (write_unverified returns it)")
         parts.append(f"a model of {n} images failed verification and was {fate}: "
                      f"{m.verification.final.describe(names, max_items=3)}")
     return "; ".join(parts) + "."
