@@ -207,7 +207,12 @@ _CLI_OPTIONS: list[tuple[str, str, str]] = [
     ("register_min_inliers", "register_min_inliers",
      "inliers an absolute pose needs to place an image"),
     ("clean_view_graph", "clean_view_graph",
-     "remove verified pairs that the triplets through them contradict (repeated structure)"),
+     "judge verified pairs by the triplets through them (repeated structure) and down-weight "
+     "the suspects in the triplet cover and ADMM"),
+    ("suspect_weight", "suspect_weight",
+     "weight of a suspect pair in the triplet cover and ADMM, times its inlier count"),
+    ("remove_suspect_pairs", "remove_suspect_pairs",
+     "remove the suspect pairs everywhere (tracks and BA too) instead of down-weighting them"),
     ("verify", "verify",
      "check each model against its verified pairs; re-place or remove images they contradict"),
     ("verify_max_epipolar_error", "verification.max_epipolar_error_px",
@@ -218,6 +223,7 @@ _CLI_OPTIONS: list[tuple[str, str, str]] = [
     ("write_projective", "write_projective", "also write projective_cameras.txt per model"),
     ("binary", "binary", "write binary (1) or text (0) models"),
     ("seed", "seed", "random seed"),
+    ("num_threads", "num_threads", "threads (-1: all cores)"),
 ]
 
 

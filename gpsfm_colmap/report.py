@@ -285,14 +285,14 @@ def plot_view_graph(result: MapperResult, Figure: Any, path: Path) -> str:
             ax.add_collection(PolyCollection(polys, facecolors=colour, edgecolors=colour,
                                              alpha=0.18, linewidths=0.8, zorder=2))
         n_triplets.append(len(polys))
-    # The pairs the view-graph cleaning removed before the reconstruction.
+    # The pairs the view-graph cleaning removed (or down-weighted) before the reconstruction.
     removed = list(result.cleaning.suspects) if result.cleaning is not None else []
     removed = [c for c in removed if int(c.image_id1) in pos and int(c.image_id2) in pos]
     if removed:
         ax.add_collection(LineCollection(
             [(pos[int(c.image_id1)], pos[int(c.image_id2)]) for c in removed],
             colors="darkorange", linewidths=1.0, linestyles="dotted", zorder=1.5,
-            label=f"pairs removed by the view-graph cleaning ({len(removed)})"))
+            label=f"pairs {result.cleaning.action} by the view-graph cleaning ({len(removed)})"))
     # The pairs each model's final verification found contradicting it.
     bad = [c for m in result.models for c in _contradicting_pairs(m)]
     if bad:
@@ -337,8 +337,8 @@ def plot_view_graph(result: MapperResult, Figure: Any, path: Path) -> str:
         contradict = " The model was not verified (--verify 0)."
     if removed:
         contradict += (f" Orange dotted lines: the {len(removed)} pair(s) the view-graph "
-                       "cleaning removed before the reconstruction (the triplets through "
-                       "them contradict their matches).")
+                       f"cleaning {result.cleaning.action} before the reconstruction (the "
+                       "triplets through them contradict their matches).")
     return (f"Images on a circle (by name), lines = the {len(pairs)} usable verified pairs "
             f"(width ∝ inliers), filled triangles = the triplets of the cover that ADMM "
             f"optimised "

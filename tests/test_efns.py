@@ -322,3 +322,18 @@ def test_max_points_fits_a_subset_and_tests_all():
     assert info_sub[0].n_used <= 500 < info_full[0].n_used   # the fit used the subset
     # a 500-point ML fit is close to the 3000-point one (both far closer than the noise level)
     assert sign_dist(F_sub[0], F_full[0]) < 5 * sign_dist(F_full[0], Ft) + 1e-6
+
+
+def test_threads_give_the_same_estimates():
+    """EFNS over several threads (a chunk each) returns exactly what one thread returns."""
+    rng = np.random.default_rng(7)
+    xs1, xs2 = [], []
+    for n in (30, 60, 120, 200, 45, 90, 300, 25):
+        x1, x2, _ = two_view_scene(rng, n=n)
+        xs1.append(x1 + rng.normal(0, 0.5, x1.shape))
+        xs2.append(x2 + rng.normal(0, 0.5, x2.shape))
+    F1, i1 = efns_fundamental_batch(xs1, xs2, options=EFNSOptions(max_chunk_points=400))
+    F2, i2 = efns_fundamental_batch(xs1, xs2, options=EFNSOptions(max_chunk_points=400,
+                                                                  num_threads=2))
+    np.testing.assert_array_equal(F1, F2)
+    assert [a.cost_px2 for a in i1] == [b.cost_px2 for b in i2]

@@ -61,7 +61,7 @@ def test_one_seed_writes_identical_models(demo_scene, tmp_path):
     for k in (1, 2):
         opts = MapperOptions(seed=7, binary=True)
         reconstruct(db, output_path=tmp_path / f"run{k}", options=opts)
-        assert opts.metric_ba.random_seed == 7
+        assert opts.metric_ba.random_seed == 0  # the caller's options are not changed
     for name in ("cameras.bin", "images.bin", "points3D.bin"):
         assert (tmp_path / "run1" / "0" / name).read_bytes() == \
             (tmp_path / "run2" / "0" / name).read_bytes()

@@ -357,3 +357,39 @@ def test_tangent_bases_orthonormal_complements():
     assert np.abs(np.einsum("kia,ki->ka", B, p)).max() < 1e-14
     np.testing.assert_allclose(np.einsum("kia,kib->kab", B, B),
                                np.broadcast_to(np.eye(11), (50, 11, 11)), atol=1e-14)
+
+
+def test_compiled_camera_blocks_match_numpy(monkeypatch):
+    """The numba kernel of the reduced camera system gives numpy's blocks (same sums), and a
+    whole BA run gives the same cameras with either path and with 1 or 2 threads."""
+    from gpsfm_colmap.estimators import kernels
+
+    if not kernels.available():
+        pytest.skip("numba is not installed")
+    P, X, view, track, xy, _, _ = _scene(n=8, m=120, sigma=1e-3, seed=4)
+    P, X = _perturb(P, X, 0.01)
+    n = len(P)
+    Pn = normalize_rows(P.reshape(n, 12)).reshape(n, 3, 4)
+    Xn = normalize_rows(X)
+    st = pba._build_structure(n, Xn, view, track, xy, None)
+    lin = pba._linearize(Pn, Xn[st.tracks], st, ProjectiveBAOptions())
+    Vinv = pba._inv_sym3(lin.V)
+    Qt = np.matmul(lin.Qh, Vinv[st.track])
+    args = (Qt, lin.QhT, lin.XXt, st.pair_a, st.pair_b, st.pair_j, st.key_start)
+    compiled = kernels.camera_pair_blocks(*args)
+    monkeypatch.setenv("GPSFM_NO_NUMBA", "1")
+    reference = kernels.camera_pair_blocks(*args)
+    assert compiled.shape == (len(st.key_i), 12, 12)
+    np.testing.assert_allclose(compiled, reference, rtol=1e-10,
+                               atol=1e-12 * np.abs(reference).max())
+    P_np, _, info_np = projective_bundle_adjustment(P, X, view, track, xy)
+    monkeypatch.delenv("GPSFM_NO_NUMBA")
+    results = []
+    for threads in (1, 2):
+        kernels.set_num_threads(threads)
+        results.append(projective_bundle_adjustment(P, X, view, track, xy))
+    kernels.set_num_threads(-1)
+    for P_nb, _, info_nb in results:
+        assert info_nb.iterations == info_np.iterations
+        np.testing.assert_allclose(info_nb.final_cost, info_np.final_cost, rtol=1e-9)
+        np.testing.assert_allclose(np.abs(np.sum(P_nb * P_np, axis=(1, 2))), 1.0, atol=1e-9)

@@ -188,21 +188,28 @@ def test_castle_finds_wrong_pairs():
     assert wrong >= len(removed) - 2
 
 
-def test_mapper_removes_them_before_the_reconstruction(corrupted_db, tmp_path):
-    """The mapper drops the wrong pairs (the pair filter those whose matches stray from
-    their own F, the cleaning the rest, and nothing else), the model passes verification, and
-    the report's view-graph figure shows the removed pairs."""
+@pytest.mark.parametrize("remove", [False, True])
+def test_mapper_judges_them_before_the_reconstruction(corrupted_db, tmp_path, remove):
+    """The cleaning's suspects are wrong pairs only; the mapper down-weights them (default:
+    they stay in the pairs, for tracks and BA) or removes them (the pair filter drops those
+    whose matches stray from their own F, the cleaning the rest, and nothing else); the model
+    passes verification, and the report's view-graph figure shows the suspects."""
     pytest.importorskip("matplotlib")
     from gpsfm_colmap.controllers.mapper import MapperOptions, run_mapper
     from gpsfm_colmap.report import write_report
 
     path, wrong = corrupted_db
-    result = run_mapper(path, MapperOptions())
-    removed = {(s.image_id1, s.image_id2) for s in result.cleaning.suspects}
-    assert removed and removed <= wrong
-    assert not {(p.image_id1, p.image_id2) for p in result.data.pairs} & wrong
-    assert len(result.data.pairs) == 45 - len(wrong)
+    result = run_mapper(path, MapperOptions(remove_suspect_pairs=remove))
+    suspects = {(s.image_id1, s.image_id2) for s in result.cleaning.suspects}
+    assert suspects and suspects <= wrong
+    kept = {(p.image_id1, p.image_id2) for p in result.data.pairs}
+    if remove:
+        assert not kept & wrong
+        assert len(result.data.pairs) == 45 - len(wrong)
+    else:
+        assert suspects <= kept
     assert result.models and result.models[0].verified
     write_report(result, tmp_path / "report")
     html = (tmp_path / "report" / "report.html").read_text()
-    assert f"the {len(removed)} pair(s) the view-graph cleaning removed" in html
+    action = "removed" if remove else "down-weighted"
+    assert f"the {len(suspects)} pair(s) the view-graph cleaning {action}" in html

@@ -34,6 +34,7 @@ import numpy as np
 
 from ..errors import UnverifiedModelError, UserError
 from ..estimators.efns import EFNSOptions, efns_fundamental_batch
+from ..estimators.kernels import set_num_threads
 from ..estimators.metric_ba import (
     MetricBAOptions,
     build_reconstruction,
@@ -123,10 +124,26 @@ class MapperOptions:
     #: When self-calibration finds no consistent upgrade, also try this many of its other
     #: candidates (each through a metric BA on the core tracks) and keep the best.
     max_upgrade_candidates: int = 8
-    #: Remove verified pairs that the triplets through them cannot explain (wrong but
-    #: self-consistent pairs on repeated structure) before EFNS, tracks and the cover
+    #: Each candidate is ranked after at most this many metric BA iterations on the core
+    #: tracks (the winner then converges): a wrong upgrade does not become right by iterating
+    #: longer, and ranking every candidate to convergence took a third of the mapper's time on
+    #: a 98-image survey (self-calibration is near-critical for aerial grids).
+    upgrade_ranking_iterations: int = 30
+    #: Judge every verified pair by the triplets through it (wrong but self-consistent pairs
+    #: on repeated structure) before EFNS, tracks and the cover
     #: (processors.view_graph_cleaning; ``gpsfm-colmap view_graph_check`` runs it alone).
     clean_view_graph: bool = True
+    #: What the mapper does with the suspects: by default it keeps them for the tracks and the
+    #: BA but gives them ``suspect_weight`` times their inlier count in the triplet cover and
+    #: ADMM, so triplets avoid them where the graph allows; ``remove_suspect_pairs`` drops
+    #: them everywhere.  Removing cut a 98-image aerial survey (no wrong pair at all) into
+    #: weakly linked flight lines: 310 of its 1307 pairs, all between lines, were suspects,
+    #: because pairs whose matches lie in a narrow band have ill-conditioned F's that one LM
+    #: step from the triplet ADMM cannot fit; the mapper then failed (exit 3) where it is
+    #: right without the cleaning.  The final verification catches what down-weighting lets
+    #: through (castle-P30: right either way).
+    remove_suspect_pairs: bool = False
+    suspect_weight: float = 0.01
     view_graph_cleaning: ViewGraphCleaningOptions = field(
         default_factory=ViewGraphCleaningOptions)
     #: Check every model against the verified pairs it came from (processors.verification);
@@ -153,6 +170,11 @@ class MapperOptions:
     binary: bool = True
     #: Seed of every random choice (the same database and options give the same model).
     seed: int = 0
+    #: Threads (COLMAP's flag; ≤ 0: all cores): EFNS (a thread per chunk of pairs), the
+    #: projective BA's reduced camera system (numba kernel) and pycolmap's bundle adjustment
+    #: (Ceres).  The model is the same up to rounding (threaded sums and factorizations add
+    #: in another order).
+    num_threads: int = -1
 
     def validate(self) -> None:
         checks = [
@@ -168,6 +190,8 @@ class MapperOptions:
             (self.projective.admm.max_iterations >= 1, "admm_max_iterations must be at least 1"),
             (self.metric_ba.filter_max_reproj_error > 0,
              "filter_max_reproj_error must be positive"),
+            (0 < self.suspect_weight <= 1, "suspect_weight must be in (0, 1]"),
+            (self.upgrade_ranking_iterations >= 1, "upgrade_ranking_iterations must be >= 1"),
             (self.verification.max_epipolar_error_px > 0,
              "verify_max_epipolar_error must be positive"),
             (0 <= self.metric_ba.filter_min_tri_angle < 90,
@@ -373,6 +397,7 @@ def run_mapper(
 def _run_mapper(database_path: str | os.PathLike, options: MapperOptions) -> MapperResult:
     """The stages in order; each is one call, timed and logged once."""
     options.validate()
+    options = _with_threads(options)
     _seed_everything(options)
     timer = StageTimer()
     t_start = time.perf_counter()
@@ -380,8 +405,10 @@ def _run_mapper(database_path: str | os.PathLike, options: MapperOptions) -> Map
         data = read_stage(database_path, options)
     cleaning = None
     if options.clean_view_graph:
-        with timer("view-graph cleaning"):                          # 2. wrong pairs out
+        with timer("view-graph cleaning"):                          # 2. wrong pairs judged
             data, cleaning = view_graph_cleaning_stage(data, options)
+    down_weighted = frozenset() if cleaning is None or options.remove_suspect_pairs else \
+        frozenset((s.image_id1, s.image_id2) for s in cleaning.suspects)
     with timer("EFNS fundamental matrices"):                        # 3. EFNS per pair
         F, efns_summary = refine_fundamental_matrices(data, options)
         pairs = pairs_for_tracks(data, efns_summary, options)
@@ -406,7 +433,7 @@ def _run_mapper(database_path: str | os.PathLike, options: MapperOptions) -> Map
             logger.info("%s: %d images", label, comp.size)
             try:                                                    # 5.-9. per component
                 m = reconstruct_component(data, tracks, graph.subgraph(comp), F, options, timer,
-                                          database_copy)
+                                          database_copy, down_weighted)
             except Exception as e:  # one component's failure must not cost the others
                 logger.warning("%s (%d images) failed: %s: %s; no model for it", label,
                                comp.size, type(e).__name__, e,
@@ -424,6 +451,17 @@ def _run_mapper(database_path: str | os.PathLike, options: MapperOptions) -> Map
     models.sort(key=lambda m: -m.reconstruction.num_reg_images())
     timer.times["total"] = time.perf_counter() - t_start
     return MapperResult(models, unplaced, timer.times, data, efns_summary, cleaning)
+
+
+def _with_threads(options: MapperOptions) -> MapperOptions:
+    """A copy of ``options`` whose stages use ``num_threads`` threads (resolved: all cores
+    for ≤ 0); numba's pool is set to it."""
+    n = set_num_threads(options.num_threads)
+    logger.debug("%d thread(s)", n)
+    return dataclasses.replace(
+        options, num_threads=n,
+        efns=dataclasses.replace(options.efns, num_threads=n),
+        metric_ba=dataclasses.replace(options.metric_ba, num_threads=n))
 
 
 def _seed_everything(options: MapperOptions) -> None:
@@ -454,18 +492,23 @@ def read_stage(database_path: str | os.PathLike, options: MapperOptions) -> Data
 
 def view_graph_cleaning_stage(data: DatabaseData, options: MapperOptions
                               ) -> tuple[DatabaseData, ViewGraphCleaningResult]:
-    """The database's pairs without the suspects of processors.view_graph_cleaning."""
+    """The suspects of processors.view_graph_cleaning; the database's pairs without them
+    with ``remove_suspect_pairs`` (else all of them: the suspects are down-weighted)."""
     sizes = {i: (data.cameras[im.camera_id].width, data.cameras[im.camera_id].height)
              for i, im in data.images.items() if im.camera_id in data.cameras}
     result = clean_view_graph(data.pairs, data.keypoints, sizes, options.view_graph_cleaning)
     result.image_names = {i: im.name for i, im in data.images.items()}
+    remove = options.remove_suspect_pairs
+    result.action = "removed" if remove else "down-weighted"
     if result.suspects:
-        logger.info("view-graph cleaning: %d of %d pairs removed (the triplets through them "
+        logger.info("view-graph cleaning: %d of %d pairs %s (the triplets through them "
                     "contradict their matches: wrong but self-consistent pairs, e.g. repeated "
-                    "structure)%s", len(result.suspects), result.num_pairs,
+                    "structure, or ill-conditioned F's)%s", len(result.suspects),
+                    result.num_pairs, "removed" if remove else
+                    f"down-weighted ×{options.suspect_weight:g} in the triplet cover and ADMM",
                     f"; {len(result.kept_for_connectivity)} such pairs kept to keep the view "
-                    "graph connected" if result.kept_for_connectivity else "")
-    return dataclasses.replace(data, pairs=list(result.kept)), result
+                    "graph connected" if remove and result.kept_for_connectivity else "")
+    return (dataclasses.replace(data, pairs=list(result.kept)) if remove else data), result
 
 
 def refine_fundamental_matrices(
@@ -560,6 +603,7 @@ def select_components(graph: ViewGraph, data: DatabaseData, options: MapperOptio
 def reconstruct_component(
     data: DatabaseData, tracks: Tracks, graph: ViewGraph, F: dict[int, np.ndarray],
     options: MapperOptions, timer: StageTimer, database_copy: Path | None,
+    down_weighted: frozenset = frozenset(),
 ) -> ModelResult | None:
     """One view-graph component, stage by stage:
 
@@ -567,7 +611,7 @@ def reconstruct_component(
     (-> once more from every triplet when no upgrade explains the images)
     -> metric refinement -> verification.
     """
-    problem = component_problem(data, tracks, graph, F, options)
+    problem = component_problem(data, tracks, graph, F, options, down_weighted)
     image_ids = problem.image_ids
     attempts = projective_attempts(options)
     for attempt, projective_options in enumerate(attempts):
@@ -619,7 +663,11 @@ def reconstruct_component(
 
 
 def component_problem(data: DatabaseData, tracks: Tracks, graph: ViewGraph,
-                      F: dict[int, np.ndarray], options: MapperOptions) -> ComponentProblem:
+                      F: dict[int, np.ndarray], options: MapperOptions,
+                      down_weighted: frozenset = frozenset()) -> ComponentProblem:
+    """The component's F's in the paper's convention, their weights (inlier counts, times
+    ``suspect_weight`` for the cleaning's suspects in ``down_weighted``, (image_id1,
+    image_id2) pairs), tracks and core tracks."""
     image_ids = graph.image_ids
     index = {int(i): k for k, i in enumerate(image_ids)}
     # The paper's convention: x_iᵀ F_ij x_j = 0; COLMAP's F of (id1, id2) is F_{id2 id1}.
@@ -627,7 +675,8 @@ def component_problem(data: DatabaseData, tracks: Tracks, graph: ViewGraph,
     for p in graph.pairs:
         i, j = index[p.image_id1], index[p.image_id2]
         F_hat[(i, j)] = F[p.pair_id].T
-        weights[(i, j)] = float(p.num_inliers)
+        weights[(i, j)] = float(p.num_inliers) * (
+            options.suspect_weight if (p.image_id1, p.image_id2) in down_weighted else 1.0)
     sub = tracks.subset(image_ids.tolist())
     obs_view = np.searchsorted(image_ids, sub.obs_image_id)
     cams = [data.cameras[data.images[int(i)].camera_id] for i in image_ids]
@@ -700,11 +749,13 @@ def choose_upgrade(problem: ComponentProblem, proj, sc, data: DatabaseData,
     threshold = options.metric_ba.filter_max_reproj_error
     upgrades = [sc] + sc.alternatives[:options.max_upgrade_candidates]
     choice = UpgradeChoice(sc.K, sc.R, sc.t, core_observations=int(in_core.sum()))
+    ranking = options.metric_ba if len(upgrades) == 1 else dataclasses.replace(
+        options.metric_ba, max_num_iterations=options.upgrade_ranking_iterations)
     best_rec = None
     for k, cand in enumerate(upgrades):
         rec = _build_metric(problem, proj, data, cand.K, cand.R, cand.t, threshold * 4,
                             in_core=in_core)
-        pre = bundle_adjust(rec, options.metric_ba, refine_extra_params=False)
+        pre = bundle_adjust(rec, ranking, refine_extra_params=False)
         K, R, t = metric_cameras(rec, problem.image_ids[reg])
         _, ok = triangulate_metric(K, R, t, problem.sizes[reg], ov, ot, oxy,
                                    problem.tracks.n_tracks, threshold, obs_mask=in_core)

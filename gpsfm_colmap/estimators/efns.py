@@ -37,12 +37,14 @@ all pairs of the chunk (pays for small pairs: ~3-4x for 120 points; neutral for 
 from __future__ import annotations
 
 import dataclasses
+import os
+from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from ..log import logger, progress
-from .linalg import normalize_rows
+from .linalg import SingleThreadedBLAS, normalize_rows
 
 __all__ = [
     "EFNSOptions",
@@ -122,6 +124,10 @@ class EFNSOptions:
     #: Re-run pairs that did not converge: with the paper's midpoint step from the same start,
     #: then (for ``init="given"``) from Taubin's start; the best converged answer is kept.
     retry_midpoint: bool = True
+    #: Threads over the chunks (each chunk is independent; numpy releases the GIL in its
+    #: batched products and eigen-solves): 1 = this thread, ≤ 0 = all cores.  BLAS is kept on
+    #: one thread meanwhile (linalg.SingleThreadedBLAS).
+    num_threads: int = 1
 
     def __post_init__(self) -> None:
         if self.init not in ("taubin", "ls", "given"):
@@ -690,10 +696,20 @@ def efns_fundamental_batch(
     valid = np.array([nm is not None for nm in norm], bool)
     sizes = np.array([len(nm[0]) if nm is not None else 0 for nm in norm])
     idx_valid = np.flatnonzero(valid)
-    chunks = _chunks(sizes[idx_valid], opts.max_chunk_points)
-    for ch in progress(chunks, desc="EFNS", total=len(chunks), unit="chunk"):
-        ks = idx_valid[ch]
-        _solve_chunk(ks, norm, Fgiven, Fs, infos, opts)
+    chunks = [idx_valid[ch] for ch in _chunks(sizes[idx_valid], opts.max_chunk_points)]
+    threads = min(len(chunks), (os.cpu_count() or 1) if opts.num_threads <= 0
+                  else opts.num_threads)
+    with SingleThreadedBLAS(threads > 1):
+        if threads > 1:  # chunks write disjoint rows of Fs / infos
+            with ThreadPoolExecutor(threads, thread_name_prefix="efns") as pool:
+                jobs = [pool.submit(_solve_chunk, ks, norm, Fgiven, Fs, infos, opts)
+                        for ks in chunks]
+                for job in progress(as_completed(jobs), desc="EFNS", total=len(jobs),
+                                    unit="chunk"):
+                    job.result()
+        else:
+            for ks in progress(chunks, desc="EFNS", total=len(chunks), unit="chunk"):
+                _solve_chunk(ks, norm, Fgiven, Fs, infos, opts)
 
     retry = [k for k in idx_valid if not infos[k].converged]
     if retry and opts.retry_midpoint:

@@ -15,6 +15,7 @@ self-calibrated cameras and the tracks, bundle-adjust it, filter, complete/merge
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import time
 from collections.abc import Mapping
@@ -62,6 +63,13 @@ class MetricBAOptions:
     loss: str = "cauchy"
     #: Scale of the robust loss in pixels.
     loss_scale: float = 1.0
+    #: After the last round's filter, one more BA with this loss ("trivial": plain least
+    #: squares, as COLMAP's global BA), then the filter once more; None or the same as
+    #: ``loss`` skips it.  A robust loss at 1 px down-weights inliers when the keypoint noise
+    #: is itself ~1 px: on a 100-image survey with 1 px noise the Cauchy-only refinement left
+    #: rotation / position medians 1.19× / 1.25× the incremental mapper's (issue #14); the
+    #: outliers are gone by then (filter_max_reproj_error).
+    final_loss: str | None = "trivial"
     #: Observations with a larger reprojection error (px) are removed after each BA.
     filter_max_reproj_error: float = 4.0
     #: Points whose largest pairwise triangulation angle is below this (degrees) are removed.
@@ -482,6 +490,17 @@ def metric_refinement(rec: pycolmap.Reconstruction, options: MetricBAOptions | N
                     ", ".join(f"{k} {rinfo[k]}" for k in ("triangulated", "completed", "merged")
                               if k in rinfo) or "no track completion",
                     rinfo["num_points3D"], rinfo["mean_reprojection_error"])
+    if o.final_loss and o.final_loss != o.loss and rec.num_points3D() > 0:
+        polish = dataclasses.replace(o, loss=o.final_loss)
+        extra = o.refine_extra_params and (max(1, o.num_rounds) - 1 >= o.extra_params_from_round
+                                           or o.num_rounds <= 1)
+        info["polish"] = bundle_adjust(rec, polish, refine_extra_params=extra)
+        info["polish"]["filtered_observations"] = int(
+            obs_manager.filter_all_points3D(o.filter_max_reproj_error, o.filter_min_tri_angle))
+        logger.info("metric BA, %s loss: cost %.4g → %.4g (%d it, %.2f s), %d observations "
+                    "filtered", o.final_loss, info["polish"]["initial_cost"],
+                    info["polish"]["final_cost"], info["polish"]["iterations"],
+                    info["polish"]["seconds"], info["polish"]["filtered_observations"])
     info["final"] = _stats(rec)
     info["seconds"] = time.perf_counter() - t_start
     return info

@@ -68,7 +68,8 @@ import scipy.sparse
 import scipy.sparse.linalg
 
 from ..log import Ticker, logger
-from .linalg import normalize_rows
+from .kernels import camera_pair_blocks, get_num_threads
+from .linalg import BLASThreads, SingleThreadedBLAS, normalize_rows
 from .triangulation import TriangulationOptions, triangulate_tracks
 
 __all__ = ["ProjectiveBAOptions", "ProjectiveBAInfo", "projective_bundle_adjustment"]
@@ -110,7 +111,7 @@ class ProjectiveBAOptions:
     #: dense 1.98 s, sparse 1.08 s; 400 views: 12.5 s vs 3.1 s.
     dense_camera_limit: int = 4000
     sparse_density: float = 0.3
-    #: Run with OpenBLAS limited to one thread (restored afterwards), see _SingleThreadedBLAS.
+    #: Run with OpenBLAS limited to one thread (restored afterwards), see linalg.SingleThreadedBLAS.
     single_threaded_blas: bool = True
     triangulation: TriangulationOptions = field(default_factory=TriangulationOptions)
 
@@ -141,66 +142,6 @@ class ProjectiveBAInfo:
 # ----------------------------------------------------------------------------------------------
 # Small batched helpers
 # ----------------------------------------------------------------------------------------------
-
-
-def _openblas_thread_controls() -> list[tuple]:
-    """(get, set) pairs of every OpenBLAS loaded in this process (numpy's and scipy's).
-
-    Linux only (reads /proc/self/maps); empty elsewhere or when the symbols are missing.
-    """
-    import ctypes
-
-    out = []
-    try:
-        with open("/proc/self/maps") as fh:
-            paths = sorted({ln.split()[-1] for ln in fh if "openblas" in ln.lower() and "/" in ln})
-    except OSError:
-        return out
-    for path in paths:
-        try:
-            lib = ctypes.CDLL(path)  # already loaded: the same handle
-        except OSError:
-            continue
-        for pre, suf in (("scipy_openblas_", "64_"), ("scipy_openblas_", ""), ("openblas_", "64_"),
-                         ("openblas_", "")):
-            get = getattr(lib, f"{pre}get_num_threads{suf}", None)
-            put = getattr(lib, f"{pre}set_num_threads{suf}", None)
-            if get is not None and put is not None:
-                put.argtypes = [ctypes.c_int]
-                out.append((get, put))
-                break
-    return out
-
-
-class _SingleThreadedBLAS:
-    """Run a block with every loaded OpenBLAS on one thread, restoring the counts after.
-
-    The BA's BLAS / LAPACK calls are small (≤ a few thousand unknowns): threads gain nothing,
-    and on a busy machine OpenBLAS's spinning threads made the reduced-system solve 10-40x
-    slower (measured: 396×396 solve 78 ms with 2 threads under load, 2 ms with one).
-    """
-
-    def __init__(self, enabled: bool = True) -> None:
-        self.enabled = enabled
-        self.saved: list[tuple] = []
-
-    def __enter__(self) -> "_SingleThreadedBLAS":
-        if self.enabled:
-            try:
-                for get, put in _openblas_thread_controls():
-                    self.saved.append((put, int(get())))
-                    put(1)
-            except Exception:  # never let thread control break the solver
-                pass
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        for put, count in self.saved:
-            try:
-                put(count)
-            except Exception:
-                pass
-        self.saved = []
 
 
 def _tangent_bases(p: np.ndarray) -> np.ndarray:
@@ -500,14 +441,8 @@ def _solve(lin: _Linearization, P: np.ndarray, X: np.ndarray, st: _Structure, la
     # Per camera pair (i, k): Σ_pairs M_ab ⊗ X_jX_jᵀ with M_ab = Q̂_a V⁻¹ Q̂_bᵀ (3×3), one GEMM
     # (9 × p)(p × 16) per camera pair; M and the X_jX_jᵀ gathered per camera pair too (stays in
     # cache: 25 % faster than whole-array gathers on De Guerre).
-    q = len(st.key_i)
-    R = np.empty((q, 9, 16))
-    ks, pa, pb, pj, XXt, QhT = st.key_start, st.pair_a, st.pair_b, st.pair_j, lin.XXt, lin.QhT
-    for t in range(q):
-        s0, s1 = ks[t], ks[t + 1]
-        M = np.matmul(Qt.take(pa[s0:s1], axis=0), QhT.take(pb[s0:s1], axis=0))
-        np.dot(M.reshape(-1, 9).T, XXt.take(pj[s0:s1], axis=0), out=R[t])
-    R12 = R.reshape(q, 3, 3, 4, 4).transpose(0, 1, 3, 2, 4).reshape(q, 12, 12)
+    R12 = camera_pair_blocks(Qt, lin.QhT, lin.XXt, st.pair_a, st.pair_b, st.pair_j,
+                             st.key_start)
 
     # Reduced camera system blocks: diagonal U_i + λD_i + c_i p_ipᵢᵀ − R_ii, off-diagonal −R_ik.
     diag = st.key_i == st.key_k
@@ -532,8 +467,10 @@ def _solve(lin: _Linearization, P: np.ndarray, X: np.ndarray, st: _Structure, la
             # builds whose thread pools, used alternately, spin against each other — 10-25x
             # slower on a loaded 2-core machine — unless single_threaded_blas is on.)
             S = S.reshape(12 * n, 12 * n)
+            # (Above ~1000 unknowns the factorization is worth the BLAS threads.)
             try:
-                cf = scipy.linalg.cho_factor(S, check_finite=False)
+                with BLASThreads(get_num_threads() if 12 * n >= 1000 else 1):
+                    cf = scipy.linalg.cho_factor(S, check_finite=False)
                 dc = scipy.linalg.cho_solve(cf, rhs, check_finite=False).reshape(n, 12)
             except np.linalg.LinAlgError:
                 dc = np.linalg.solve(S, rhs).reshape(n, 12)
@@ -698,7 +635,7 @@ def projective_bundle_adjustment(
     """
     t0 = time.perf_counter()
     opts = options or ProjectiveBAOptions()
-    with _SingleThreadedBLAS(opts.single_threaded_blas):
+    with SingleThreadedBLAS(opts.single_threaded_blas):
         P, X, info = _bundle_adjust(P, X, obs_view, obs_track, obs_xy, opts, obs_mask)
     info.seconds = time.perf_counter() - t0
     return P, X, info

@@ -107,6 +107,9 @@ class ViewGraphCleaningResult:
     num_triplets: int = 0
     seconds: float = 0.0
     image_names: dict[int, str] = field(default_factory=dict)  #: filled by the caller
+    #: What the caller did with the suspects: "removed" or "down-weighted" (the mapper's
+    #: default: kept for tracks and BA, down-weighted in the triplet cover and ADMM).
+    action: str = "removed"
 
     @property
     def num_suspects(self) -> int:
