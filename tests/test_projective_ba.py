@@ -57,14 +57,17 @@ def _cost(P, X, view, track, xy, loss="huber", delta=0.1):
     return 0.5 * rho.sum()
 
 
-@pytest.mark.parametrize("dense_camera_limit", [4000, 0])  # dense solve / sparse LU
-def test_gradient_and_step_match_dense_normal_equations(dense_camera_limit):
+@pytest.mark.parametrize("solver", [dict(dense_camera_limit=4000),  # dense Cholesky
+                                    dict(dense_camera_limit=0),  # sparse LU
+                                    dict(dense_camera_limit=0, cg_min_views=1,
+                                         cg_tolerance=1e-13)])  # block-Jacobi CG
+def test_gradient_and_step_match_dense_normal_equations(solver):
     """Analytic gradient vs finite differences, and the Schur-complement LM step vs a dense
     solve of the same damped normal equations (cameras: ambient vec(P) + scale penalty c·ppᵀ;
     points: tangent space)."""
     P, X, view, track, xy, _, _ = _scene(n=5, m=40, sigma=1e-2, seed=2)
     P, X = _perturb(P, X, 0.01)
-    opts = ProjectiveBAOptions(loss="trivial", dense_camera_limit=dense_camera_limit)
+    opts = ProjectiveBAOptions(loss="trivial", **solver)
     n = len(P)
     Pn = normalize_rows(P.reshape(n, 12)).reshape(n, 3, 4)
     Xn = normalize_rows(X)

@@ -4,7 +4,7 @@ Reads top to bottom like the guide's diagram (``_run_mapper`` and ``reconstruct_
 the stage sequence; each stage is one call, timed once, with a typed result)::
 
     read database (read-only) + pair filter                      read_stage
-    -> view-graph cleaning: wrong but self-consistent pairs out  processors.view_graph_cleaning
+    -> view-graph cleaning: suspect pairs down-weighted          processors.view_graph_cleaning
     -> EFNS F for every usable pair, and the matches it keeps    refine_fundamental_matrices
     -> conflict-aware tracks + view graph from the kept matches  scene.tracks, scene.view_graph
     -> per view-graph component:
@@ -14,6 +14,7 @@ the stage sequence; each stage is one call, timed once, with a typed result)::
           (-> once more from every triplet when none explains the images)
        -> metric refinement (pycolmap BA, track completion)      estimators.metric_ba
        -> verification against the verified pairs                processors.verification
+       -> final BA, plain least squares (the outliers are gone)  final_bundle_adjustment
        -> metric ambiguity check (collinear centres)             metric_ambiguity
     -> write OUT/0, OUT/1, ... (largest first, each complete or absent; a model that failed
        verification only with write_unverified, and the run exits 3)
@@ -39,6 +40,7 @@ from ..estimators.metric_ba import (
     MetricBAOptions,
     build_reconstruction,
     bundle_adjust,
+    final_bundle_adjustment,
     metric_refinement,
 )
 from ..estimators.projective_ba import ProjectiveBAOptions
@@ -124,11 +126,6 @@ class MapperOptions:
     #: When self-calibration finds no consistent upgrade, also try this many of its other
     #: candidates (each through a metric BA on the core tracks) and keep the best.
     max_upgrade_candidates: int = 8
-    #: Each candidate is ranked after at most this many metric BA iterations on the core
-    #: tracks (the winner then converges): a wrong upgrade does not become right by iterating
-    #: longer, and ranking every candidate to convergence took a third of the mapper's time on
-    #: a 98-image survey (self-calibration is near-critical for aerial grids).
-    upgrade_ranking_iterations: int = 30
     #: Judge every verified pair by the triplets through it (wrong but self-consistent pairs
     #: on repeated structure) before EFNS, tracks and the cover
     #: (processors.view_graph_cleaning; ``gpsfm-colmap view_graph_check`` runs it alone).
@@ -170,7 +167,8 @@ class MapperOptions:
     binary: bool = True
     #: Seed of every random choice (the same database and options give the same model).
     seed: int = 0
-    #: Threads (COLMAP's flag; ≤ 0: all cores): EFNS (a thread per chunk of pairs), the
+    #: Threads (COLMAP's flag; ≤ 0: all cores): the view-graph cleaning (a thread per chunk
+    #: of triplets), EFNS (a thread per chunk of pairs), the
     #: projective BA's reduced camera system (numba kernel) and pycolmap's bundle adjustment
     #: (Ceres).  The model is the same up to rounding (threaded sums and factorizations add
     #: in another order).
@@ -191,7 +189,6 @@ class MapperOptions:
             (self.metric_ba.filter_max_reproj_error > 0,
              "filter_max_reproj_error must be positive"),
             (0 < self.suspect_weight <= 1, "suspect_weight must be in (0, 1]"),
-            (self.upgrade_ranking_iterations >= 1, "upgrade_ranking_iterations must be >= 1"),
             (self.verification.max_epipolar_error_px > 0,
              "verify_max_epipolar_error must be positive"),
             (0 <= self.metric_ba.filter_min_tri_angle < 90,
@@ -416,7 +413,7 @@ def _run_mapper(database_path: str | os.PathLike, options: MapperOptions) -> Map
         raise UserError(f"None of the {len(data.pairs)} usable pairs keeps "
                         f"{options.read.min_num_inliers} matches that fit its fundamental matrix.")
     with timer("tracks and view graph"):                            # 4. tracks, view graph
-        tracks = build_tracks(data.keypoints, pairs, options.tracks)
+        tracks = build_tracks(data.keypoints, pairs, options.tracks, last=down_weighted)
         graph = ViewGraph.from_pairs(pairs)
     logger.info("%d tracks (mean length %.2f)", tracks.n_tracks,
                 float(tracks.lengths.mean()) if tracks.n_tracks else 0.0)
@@ -461,6 +458,7 @@ def _with_threads(options: MapperOptions) -> MapperOptions:
     return dataclasses.replace(
         options, num_threads=n,
         efns=dataclasses.replace(options.efns, num_threads=n),
+        view_graph_cleaning=dataclasses.replace(options.view_graph_cleaning, num_threads=n),
         metric_ba=dataclasses.replace(options.metric_ba, num_threads=n))
 
 
@@ -607,36 +605,70 @@ def reconstruct_component(
 ) -> ModelResult | None:
     """One view-graph component, stage by stage:
 
-    projective reconstruction -> self-calibration -> upgrade choice
-    (-> once more from every triplet when no upgrade explains the images)
-    -> metric refinement -> verification.
+    projective reconstruction -> self-calibration -> upgrade choice -> metric refinement
+    -> verification (-> once more from every valid triplet when no upgrade explains the
+    images or the model fails verification) -> final BA (plain least squares).
     """
     problem = component_problem(data, tracks, graph, F, options, down_weighted)
-    image_ids = problem.image_ids
     attempts = projective_attempts(options)
+    best: ModelResult | None = None
     for attempt, projective_options in enumerate(attempts):
-        with timer("projective reconstruction"):
-            proj = projective_stage(problem, projective_options)
-        if proj.registered.sum() < options.min_model_size:
-            logger.warning("component of %d images: only %d placed; no model", len(image_ids),
-                           int(proj.registered.sum()))
-            return None
-        with timer("self-calibration"):
-            sc = self_calibration_stage(problem, proj, data, options)
-        with timer("upgrade choice"):
-            choice = choose_upgrade(problem, proj, sc, data, options)
-        if choice.explains_core or attempt == len(attempts) - 1:
+        last = attempt == len(attempts) - 1
+        m = _attempt(problem, projective_options, graph, data, options, timer, database_copy,
+                     last)
+        if m is not None and (best is None or _agreement(m) > _agreement(best)):
+            best = m
+        if best is not None and (best.verified or last):
             break
+        if m is not None:
+            logger.warning("the model fails verification (%s); building the projective "
+                           "reconstruction again from every valid triplet",
+                           m.verification.final.describe(
+                               {i: im.name for i, im in data.images.items()}, max_items=3))
+    if best is None:
+        return None
+    with timer("final BA"):
+        final_bundle_adjustment(best.reconstruction, options.metric_ba)
+    if best.reconstruction.num_reg_images() < options.min_model_size:
+        return None
+    return best
+
+
+def _agreement(m: ModelResult) -> float:
+    """How well a model agrees with its pairs (to keep the better of two attempts)."""
+    v = m.verification
+    return 2.0 if v is None or v.passed else float(v.final.model_agreement)
+
+
+def _attempt(problem: ComponentProblem, projective_options: ProjectiveOptions,
+             graph: ViewGraph, data: DatabaseData, options: MapperOptions, timer: StageTimer,
+             database_copy: Path | None, last: bool) -> ModelResult | None:
+    """One projective reconstruction, its metric upgrade, refinement and verification; None
+    when it places too few images, when no upgrade explains the images (unless ``last``) or
+    when nothing is left to refine."""
+    image_ids = problem.image_ids
+    with timer("projective reconstruction"):
+        proj = projective_stage(problem, projective_options)
+    if proj.registered.sum() < options.min_model_size:
+        logger.warning("component of %d images: only %d placed", len(image_ids),
+                       int(proj.registered.sum()))
+        return None
+    with timer("self-calibration"):
+        sc = self_calibration_stage(problem, proj, data, options)
+    with timer("upgrade choice"):
+        choice = choose_upgrade(problem, proj, sc, data, options)
+    if not (choice.explains_core or last):
         logger.warning("no metric upgrade explains half of the core observations (best %d of "
                        "%d); building the projective reconstruction again from every valid "
                        "triplet", choice.candidates[choice.chosen].explained,
                        choice.core_observations)
+        return None
     with timer("metric refinement"):
         try:
             metric = metric_refinement_stage(problem, proj, choice, data, options,
                                              database_copy)
         except ValueError as e:  # nothing left to refine
-            logger.warning("component of %d images: metric refinement failed (%s); no model",
+            logger.warning("component of %d images: metric refinement failed (%s)",
                            len(image_ids), e)
             return None
     rec = metric.reconstruction
@@ -645,6 +677,13 @@ def reconstruct_component(
         with timer("verification"):
             check = verify_and_repair(rec, graph.pairs, data, image_ids, database_copy,
                                       metric_refinement_options(options), options)
+    return ModelResult(rec, image_ids, _unplaced(proj, metric, check, image_ids), proj, sc,
+                       metric, check, choice)
+
+
+def _unplaced(proj, metric: MetricRefinementResult, check: VerificationStage | None,
+              image_ids: np.ndarray) -> dict[int, str]:
+    """image_id -> why it is not in the model, for the component's images."""
     unplaced = {int(image_ids[v]): why for v, why in proj.unplaced.items()}
     for i in metric.registered_by_pose_ids + (check.replaced_image_ids if check else []):
         unplaced.pop(int(i), None)
@@ -657,9 +696,7 @@ def reconstruct_component(
     for i in (check.removed_image_ids if check else []):
         unplaced[int(i)] = ("its verified pairs contradict its placement, and absolute pose "
                             "could not place it consistently")
-    if rec.num_reg_images() < options.min_model_size:
-        return None
-    return ModelResult(rec, image_ids, unplaced, proj, sc, metric, check, choice)
+    return unplaced
 
 
 def component_problem(data: DatabaseData, tracks: Tracks, graph: ViewGraph,
@@ -749,13 +786,11 @@ def choose_upgrade(problem: ComponentProblem, proj, sc, data: DatabaseData,
     threshold = options.metric_ba.filter_max_reproj_error
     upgrades = [sc] + sc.alternatives[:options.max_upgrade_candidates]
     choice = UpgradeChoice(sc.K, sc.R, sc.t, core_observations=int(in_core.sum()))
-    ranking = options.metric_ba if len(upgrades) == 1 else dataclasses.replace(
-        options.metric_ba, max_num_iterations=options.upgrade_ranking_iterations)
     best_rec = None
     for k, cand in enumerate(upgrades):
         rec = _build_metric(problem, proj, data, cand.K, cand.R, cand.t, threshold * 4,
                             in_core=in_core)
-        pre = bundle_adjust(rec, ranking, refine_extra_params=False)
+        pre = bundle_adjust(rec, options.metric_ba, refine_extra_params=False)
         K, R, t = metric_cameras(rec, problem.image_ids[reg])
         _, ok = triangulate_metric(K, R, t, problem.sizes[reg], ov, ot, oxy,
                                    problem.tracks.n_tracks, threshold, obs_mask=in_core)
@@ -780,7 +815,8 @@ def choose_upgrade(problem: ComponentProblem, proj, sc, data: DatabaseData,
 def metric_refinement_options(options: MapperOptions) -> MetricBAOptions:
     """The full metric BA's options: with the cameras settled on the core tracks, complete the
     tracks first, then one BA (distortion included) and a filter."""
-    metric_options = options.metric_ba
+    # (The plain least-squares polish runs once, after the verification: final_stage.)
+    metric_options = dataclasses.replace(options.metric_ba, final_loss=None)
     if options.core_tracks_per_image > 0 and options.metric_single_round:
         metric_options = dataclasses.replace(metric_options, extra_params_from_round=0,
                                              triangulate_first=True, num_rounds=1)
@@ -816,16 +852,26 @@ def metric_refinement_stage(problem: ComponentProblem, proj, choice: UpgradeChoi
     added = register_missing_images(rec, problem.image_ids, db, metric_options,
                                     options.register_min_inliers) \
         if options.register_images else []
-    if moved or added:  # complete their tracks, then one more BA + filter round
+    result.relocalized_image_ids = moved
+    # Complete the new images' tracks, then one more BA + filter round; images that round
+    # removes (their camera moved with the new ones) get one more chance by absolute pose,
+    # and one more round.
+    for k in range(2):
+        if not (moved or added):
+            break
         again = metric_refinement(rec, dataclasses.replace(
             metric_options, num_rounds=1, triangulate_first=True, extra_params_from_round=0),
             database_path=db)
         result.rounds += again["rounds"]
         result.final = again["final"]
+        result.registered_by_pose_ids += added
+        lost = [int(i) for i in again["deregistered_image_ids"]]
         result.deregistered_image_ids = [i for i in result.deregistered_image_ids
-                                         if i not in added] + again["deregistered_image_ids"]
-        result.relocalized_image_ids = moved
-        result.registered_by_pose_ids = added
+                                         if i not in result.registered_by_pose_ids] + lost
+        moved, added = [], []
+        if k == 0 and lost and options.register_images:
+            added = register_missing_images(rec, problem.image_ids, db, metric_options,
+                                            options.register_min_inliers, candidates=lost)
     return result
 
 

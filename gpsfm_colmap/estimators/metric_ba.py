@@ -63,13 +63,15 @@ class MetricBAOptions:
     loss: str = "cauchy"
     #: Scale of the robust loss in pixels.
     loss_scale: float = 1.0
-    #: After the last round's filter, one more BA with this loss ("trivial": plain least
-    #: squares, as COLMAP's global BA), then the filter once more; None or the same as
-    #: ``loss`` skips it.  A robust loss at 1 px down-weights inliers when the keypoint noise
-    #: is itself ~1 px: on a 100-image survey with 1 px noise the Cauchy-only refinement left
-    #: rotation / position medians 1.19× / 1.25× the incremental mapper's (issue #14); the
-    #: outliers are gone by then (filter_max_reproj_error).
-    final_loss: str | None = "trivial"
+    #: After the last round's filter, one more BA with this loss (e.g. "trivial": plain
+    #: least squares, as COLMAP's global BA), then the filter once more; None (default) or
+    #: the same as ``loss`` skips it (:func:`final_bundle_adjustment`; the mapper runs it once,
+    #: after the verification).  Measured 2026-12-15: "trivial" made the Strecha scenes worse
+    #: (fountain-P11 rotation median 0.236° → 0.239°, position 5.8 → 6.0 mm; entry-P10
+    #: position 21.4 → 21.9 mm; the incremental mapper: 0.2376°, 5.98 mm, 21.2 mm): real
+    #: residuals are not Gaussian after the filter, and the Cauchy loss at 1 px keeps
+    #: weighing them down.  On synthetic data with Gaussian noise it helps (issue #14).
+    final_loss: str | None = None
     #: Observations with a larger reprojection error (px) are removed after each BA.
     filter_max_reproj_error: float = 4.0
     #: Points whose largest pairwise triangulation angle is below this (degrees) are removed.
@@ -416,6 +418,24 @@ def _open_triangulator(rec: pycolmap.Reconstruction, database_path: str, o: Metr
                 options=topt)
 
 
+def final_bundle_adjustment(rec: pycolmap.Reconstruction, options: MetricBAOptions,
+                            obs_manager: Any = None) -> dict | None:
+    """One BA with ``options.final_loss`` (plain least squares by default, as COLMAP's global
+    BA) and the filter once more, in place; None when there is nothing to adjust.  The
+    robust rounds of :func:`metric_refinement` have removed the outliers by then."""
+    if not options.final_loss or rec.num_points3D() == 0 or rec.num_reg_images() < 2:
+        return None
+    o = dataclasses.replace(options, loss=options.final_loss)
+    obs_manager = obs_manager or pycolmap.ObservationManager(rec)
+    out = bundle_adjust(rec, o, refine_extra_params=o.refine_extra_params)
+    out["filtered_observations"] = int(
+        obs_manager.filter_all_points3D(o.filter_max_reproj_error, o.filter_min_tri_angle))
+    logger.info("metric BA, %s loss: cost %.4g → %.4g (%d it, %.2f s), %d observations "
+                "filtered", o.final_loss, out["initial_cost"], out["final_cost"],
+                out["iterations"], out["seconds"], out["filtered_observations"])
+    return out
+
+
 def metric_refinement(rec: pycolmap.Reconstruction, options: MetricBAOptions | None = None,
                       database_path: str | None = None) -> dict:
     """Refine a metric reconstruction in place: BA, filter, complete/merge tracks, BA, ...
@@ -490,17 +510,8 @@ def metric_refinement(rec: pycolmap.Reconstruction, options: MetricBAOptions | N
                     ", ".join(f"{k} {rinfo[k]}" for k in ("triangulated", "completed", "merged")
                               if k in rinfo) or "no track completion",
                     rinfo["num_points3D"], rinfo["mean_reprojection_error"])
-    if o.final_loss and o.final_loss != o.loss and rec.num_points3D() > 0:
-        polish = dataclasses.replace(o, loss=o.final_loss)
-        extra = o.refine_extra_params and (max(1, o.num_rounds) - 1 >= o.extra_params_from_round
-                                           or o.num_rounds <= 1)
-        info["polish"] = bundle_adjust(rec, polish, refine_extra_params=extra)
-        info["polish"]["filtered_observations"] = int(
-            obs_manager.filter_all_points3D(o.filter_max_reproj_error, o.filter_min_tri_angle))
-        logger.info("metric BA, %s loss: cost %.4g → %.4g (%d it, %.2f s), %d observations "
-                    "filtered", o.final_loss, info["polish"]["initial_cost"],
-                    info["polish"]["final_cost"], info["polish"]["iterations"],
-                    info["polish"]["seconds"], info["polish"]["filtered_observations"])
+    if o.final_loss and o.final_loss != o.loss:
+        info["polish"] = final_bundle_adjustment(rec, o, obs_manager)
     info["final"] = _stats(rec)
     info["seconds"] = time.perf_counter() - t_start
     return info

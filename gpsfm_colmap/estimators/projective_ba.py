@@ -111,6 +111,15 @@ class ProjectiveBAOptions:
     #: dense 1.98 s, sparse 1.08 s; 400 views: 12.5 s vs 3.1 s.
     dense_camera_limit: int = 4000
     sparse_density: float = 0.3
+    #: From this many views on, the reduced camera system is solved by conjugate gradients
+    #: with a block-Jacobi preconditioner (Ceres' ITERATIVE_SCHUR idea) instead of a
+    #: factorization: a dense Cholesky of 12 n unknowns grows as n³ and a sparse LU of an
+    #: aerial survey's camera graph (each image overlaps ~30 others) fills in.  The step is
+    #: then inexact (relative residual ``cg_tolerance``); Levenberg–Marquardt's gain ratio
+    #: accepts or rejects it as any other.  0 never.
+    cg_min_views: int = 150
+    cg_tolerance: float = 1e-6
+    cg_max_iterations: int = 500
     #: Run with OpenBLAS limited to one thread (restored afterwards), see linalg.SingleThreadedBLAS.
     single_threaded_blas: bool = True
     triangulation: TriangulationOptions = field(default_factory=TriangulationOptions)
@@ -475,7 +484,8 @@ def _solve(lin: _Linearization, P: np.ndarray, X: np.ndarray, st: _Structure, la
             except np.linalg.LinAlgError:
                 dc = np.linalg.solve(S, rhs).reshape(n, 12)
         else:
-            # Many images: the camera graph is sparse; a sparse LU (scipy has no sparse Cholesky).
+            # Many images: the camera graph is sparse; a sparse LU (scipy has no sparse
+            # Cholesky), or from cg_min_views on, preconditioned conjugate gradients.
             bi = np.r_[np.arange(n), st.key_i[off], st.key_k[off]]
             bk = np.r_[np.arange(n), st.key_k[off], st.key_i[off]]
             blocks = np.concatenate([Ud, -R12[off], -R12[off].transpose(0, 2, 1)])
@@ -483,7 +493,10 @@ def _solve(lin: _Linearization, P: np.ndarray, X: np.ndarray, st: _Structure, la
             kk = (12 * bk[:, None, None] + np.arange(12)[None, None, :]).repeat(12, axis=1)
             S = scipy.sparse.csc_matrix((blocks.ravel(), (ii.ravel(), kk.ravel())),
                                         shape=(12 * n, 12 * n))
-            dc = scipy.sparse.linalg.spsolve(S, rhs).reshape(n, 12)
+            if opts.cg_min_views and n >= opts.cg_min_views:
+                dc = _block_jacobi_cg(S.tocsr(), rhs, Ud, opts).reshape(n, 12)
+            else:
+                dc = scipy.sparse.linalg.spsolve(S, rhs).reshape(n, 12)
     except (np.linalg.LinAlgError, ValueError, RuntimeError):
         return None
     if not np.all(np.isfinite(dc)):
@@ -498,6 +511,22 @@ def _solve(lin: _Linearization, P: np.ndarray, X: np.ndarray, st: _Structure, la
     pred = 0.5 * (float(np.sum(dc * (lam * Dc * dc - lin.g_c)) + pen.sum())
                   + float(np.sum(dp * (lam * Dp * dp - lin.g_p))))
     return dc, dp, dP, pred
+
+
+def _block_jacobi_cg(S: scipy.sparse.csr_matrix, rhs: np.ndarray, diag_blocks: np.ndarray,
+                     opts: ProjectiveBAOptions) -> np.ndarray:
+    """Solve S x = rhs (S symmetric positive definite, 12 n × 12 n) by conjugate gradients,
+    preconditioned by the inverses of its (n, 12, 12) diagonal blocks ``diag_blocks``."""
+    n = len(diag_blocks)
+    inv = np.linalg.inv(diag_blocks)  # (n, 12, 12): LAPACK per block, once per step
+    M = scipy.sparse.linalg.LinearOperator(
+        S.shape, matvec=lambda v: np.einsum("nij,nj->ni", inv, v.reshape(n, 12)).ravel(),
+        dtype=float)
+    x, info = scipy.sparse.linalg.cg(S, rhs, rtol=opts.cg_tolerance,
+                                     maxiter=opts.cg_max_iterations, M=M)
+    if info < 0:
+        raise ValueError("conjugate gradients broke down")
+    return x
 
 
 def _retract(P: np.ndarray, X: np.ndarray, dP: np.ndarray, dp: np.ndarray, C: np.ndarray):

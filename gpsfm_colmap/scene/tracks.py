@@ -105,13 +105,17 @@ def longest_tracks_per_view(obs_view: np.ndarray, obs_track: np.ndarray, n_track
 
 
 def build_tracks(
-    keypoints: dict[int, np.ndarray], pairs: list[Pair], options: TrackOptions | None = None
+    keypoints: dict[int, np.ndarray], pairs: list[Pair], options: TrackOptions | None = None,
+    last: frozenset = frozenset(),
 ) -> Tracks:
     """Tracks from the inlier matches of ``pairs``.
 
     Args:
         keypoints: image_id -> (N_i, 2) pixel coordinates.
         pairs: usable pairs; their ``matches`` index into ``keypoints``.
+        last: (image_id1, image_id2) of pairs whose matches the conflict-aware union takes
+            after every other pair's (the view-graph cleaning's suspects): where they would
+            glue two tracks into one that meets an image twice, the others win.
     """
     options = options or TrackOptions()
     image_ids = np.array(sorted(keypoints), dtype=np.int64)
@@ -121,16 +125,20 @@ def build_tracks(
     empty = Tracks(
         np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros((0, 2)), 0
     )
+    used = [p for p in pairs
+            if p.image_id1 in offset and p.image_id2 in offset and p.num_inliers > 0]
     edges = [
         (p.matches[:, 0].astype(np.int64) + offset[p.image_id1],
          p.matches[:, 1].astype(np.int64) + offset[p.image_id2])
-        for p in pairs
-        if p.image_id1 in offset and p.image_id2 in offset and p.num_inliers > 0
+        for p in used
     ]
     if not edges or n_nodes == 0:
         return empty
-    # strongest pair first: the order in which the conflict-aware union takes the matches
-    strength = np.concatenate([np.full(e[0].size, -e[0].size) for e in edges])
+    # strongest pair first, the ``last`` pairs after all others: the order in which the
+    # conflict-aware union takes the matches (ascending)
+    strength = np.concatenate([
+        np.full(e[0].size, e[0].size if (p.image_id1, p.image_id2) in last else -e[0].size)
+        for p, e in zip(used, edges)])
     a = np.concatenate([e[0] for e in edges])
     b = np.concatenate([e[1] for e in edges])
     graph = sp.coo_matrix((np.ones(a.size, np.int8), (a, b)), shape=(n_nodes, n_nodes)).tocsr()
