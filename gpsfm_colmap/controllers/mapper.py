@@ -167,10 +167,12 @@ class MapperOptions:
     binary: bool = True
     #: Seed of every random choice (the same database and options give the same model).
     seed: int = 0
-    #: Threads (COLMAP's flag; ≤ 0: all cores): the view-graph cleaning (a thread per chunk
-    #: of triplets), EFNS (a thread per chunk of pairs), the
-    #: projective BA's reduced camera system (numba kernel) and pycolmap's bundle adjustment
-    #: (Ceres).  The model is the same up to rounding (threaded sums and factorizations add
+    #: Threads (COLMAP's flag; ≤ 0: all cores): the projective BA's reduced camera system
+    #: (numba kernel, BLAS for its Cholesky above 1,000 unknowns) and pycolmap's bundle
+    #: adjustment (Ceres).  EFNS and the view-graph cleaning stay on one thread: their
+    #: thread-per-chunk mode (``efns.num_threads``, ``view_graph_cleaning.num_threads``) was
+    #: slower with 2 threads than with 1 on a 50-image survey (5.8 → 6.8 s; 5.0 → 4.9 s):
+    #: their batched numpy steps are too small to leave the GIL for long (docs/scale.md).  The model is the same up to rounding (threaded sums and factorizations add
     #: in another order).
     num_threads: int = -1
 
@@ -457,8 +459,6 @@ def _with_threads(options: MapperOptions) -> MapperOptions:
     logger.debug("%d thread(s)", n)
     return dataclasses.replace(
         options, num_threads=n,
-        efns=dataclasses.replace(options.efns, num_threads=n),
-        view_graph_cleaning=dataclasses.replace(options.view_graph_cleaning, num_threads=n),
         metric_ba=dataclasses.replace(options.metric_ba, num_threads=n))
 
 
