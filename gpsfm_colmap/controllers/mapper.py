@@ -171,9 +171,10 @@ class MapperOptions:
     #: (numba kernel, BLAS for its Cholesky above 1,000 unknowns) and pycolmap's bundle
     #: adjustment (Ceres).  EFNS and the view-graph cleaning stay on one thread: their
     #: thread-per-chunk mode (``efns.num_threads``, ``view_graph_cleaning.num_threads``) was
-    #: slower with 2 threads than with 1 on a 50-image survey (5.8 → 6.8 s; 5.0 → 4.9 s):
-    #: their batched numpy steps are too small to leave the GIL for long (docs/scale.md).  The model is the same up to rounding (threaded sums and factorizations add
-    #: in another order).
+    #: no faster with 2 threads than with 1 on a 50-image survey (5.8 → 6.8 s; 5.0 → 4.9 s):
+    #: their batched numpy steps are too small to leave the GIL for long (docs/scale.md).
+    #: The model is the same up to rounding (threaded sums and factorizations add in another
+    #: order).
     num_threads: int = -1
 
     def validate(self) -> None:
