@@ -142,7 +142,8 @@ def _run(db: Path, truth, reader_check: bool, seed: int) -> dict:
     excluded = sum(v for k, v in result.data.excluded.items() if "disagree" in k)
     notes = [f"{excluded} pairs excluded by the pair filter"] if excluded else []
     if result.cleaning is not None and result.cleaning.suspects:
-        notes.append(f"{len(result.cleaning.suspects)} removed by the view-graph cleaning")
+        notes.append(f"{len(result.cleaning.suspects)} {result.cleaning.action} by the "
+                     "view-graph cleaning")
     if m.verification is not None and (m.verification.replaced_image_ids or
                                        m.verification.removed_image_ids):
         notes.append(f"verification re-placed {len(m.verification.replaced_image_ids)}, "
