@@ -42,26 +42,23 @@ def _openblas_thread_controls() -> list[tuple]:
     return out
 
 
-class SingleThreadedBLAS:
-    """Run a block with every loaded OpenBLAS on one thread, restoring the counts after.
+class BLASThreads:
+    """Run a block with every loaded OpenBLAS on ``n`` threads, restoring the counts after
+    (nothing when ``enabled`` is False): e.g. the few large dense factorizations (the
+    projective BA's reduced camera system above ~1000 unknowns) inside a
+    :class:`SingleThreadedBLAS` block."""
 
-    The BA's and EFNS's BLAS / LAPACK calls are small (≤ a few thousand unknowns, or stacks of
-    9×9): threads gain nothing there, and on a busy machine OpenBLAS's spinning threads made
-    the reduced-system solve 10-40x slower (measured: 396×396 solve 78 ms with 2 threads under
-    load, 2 ms with one).  Where these stages use several cores they do it themselves (numba
-    kernels, a thread per EFNS chunk), so BLAS must not add threads of its own.
-    """
-
-    def __init__(self, enabled: bool = True) -> None:
+    def __init__(self, n: int, enabled: bool = True) -> None:
+        self.n = max(1, int(n))
         self.enabled = enabled
         self.saved: list[tuple] = []
 
-    def __enter__(self) -> "SingleThreadedBLAS":
+    def __enter__(self) -> "BLASThreads":
         if self.enabled:
             try:
                 for get, put in _openblas_thread_controls():
                     self.saved.append((put, int(get())))
-                    put(1)
+                    put(self.n)
             except Exception:  # never let thread control break the solver
                 pass
         return self
@@ -75,29 +72,15 @@ class SingleThreadedBLAS:
         self.saved = []
 
 
-class BLASThreads:
-    """Run a block with every loaded OpenBLAS on ``n`` threads (restored after): for the few
-    large dense factorizations (the projective BA's reduced camera system above ~1000
-    unknowns) inside a :class:`SingleThreadedBLAS` block."""
+class SingleThreadedBLAS(BLASThreads):
+    """Run a block with every loaded OpenBLAS on one thread, restoring the counts after.
 
-    def __init__(self, n: int) -> None:
-        self.n = int(n)
-        self.saved: list[tuple] = []
+    The BA's and EFNS's BLAS / LAPACK calls are small (≤ a few thousand unknowns, or stacks of
+    9×9): threads gain nothing there, and on a busy machine OpenBLAS's spinning threads made
+    the reduced-system solve 10-40x slower (measured: 396×396 solve 78 ms with 2 threads under
+    load, 2 ms with one).  Where these stages use several cores they do it themselves (numba
+    kernels, a thread per EFNS chunk), so BLAS must not add threads of its own.
+    """
 
-    def __enter__(self) -> "BLASThreads":
-        if self.n > 1:
-            try:
-                for get, put in _openblas_thread_controls():
-                    self.saved.append((put, int(get())))
-                    put(self.n)
-            except Exception:
-                pass
-        return self
-
-    def __exit__(self, *exc: object) -> None:
-        for put, count in self.saved:
-            try:
-                put(count)
-            except Exception:
-                pass
-        self.saved = []
+    def __init__(self, enabled: bool = True) -> None:
+        super().__init__(1, enabled)

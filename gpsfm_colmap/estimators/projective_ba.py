@@ -478,7 +478,7 @@ def _solve(lin: _Linearization, P: np.ndarray, X: np.ndarray, st: _Structure, la
             S = S.reshape(12 * n, 12 * n)
             # (Above ~1000 unknowns the factorization is worth the BLAS threads.)
             try:
-                with BLASThreads(get_num_threads() if 12 * n >= 1000 else 1):
+                with BLASThreads(get_num_threads(), enabled=12 * n >= 1000):
                     cf = scipy.linalg.cho_factor(S, check_finite=False)
                 dc = scipy.linalg.cho_solve(cf, rhs, check_finite=False).reshape(n, 12)
             except np.linalg.LinAlgError:
