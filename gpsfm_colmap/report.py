@@ -988,6 +988,8 @@ def log_summary(result: MapperResult, write_unverified: bool = False) -> None:
                       f"FAILED verification: {v.describe(names, max_items=3)}")
         else:
             status = "not verified (--verify 0)"
+        if m.rebuilt_because:
+            status += f"; built again from every valid triplet ({m.rebuilt_because})"
         lines.append(
             f"  {label}: {rec.num_reg_images()}/{n_images} images, "
             f"{rec.num_points3D()} points, {rec.compute_num_observations()} observations, "

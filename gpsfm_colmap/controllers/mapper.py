@@ -169,10 +169,10 @@ class MapperOptions:
     seed: int = 0
     #: Threads (COLMAP's flag; ≤ 0: all cores): the projective BA's reduced camera system
     #: (numba kernel, BLAS for its Cholesky above 1,000 unknowns) and pycolmap's bundle
-    #: adjustment (Ceres).  EFNS and the view-graph cleaning stay on one thread: their
-    #: thread-per-chunk mode (``efns.num_threads``, ``view_graph_cleaning.num_threads``) was
-    #: no faster with 2 threads than with 1 on a 50-image survey (5.8 → 6.8 s; 5.0 → 4.9 s):
-    #: their batched numpy steps are too small to leave the GIL for long (docs/scale.md).
+    #: adjustment (Ceres).  EFNS and the view-graph cleaning stay on one thread: a thread
+    #: per chunk (``efns.num_threads``; tried for the cleaning too) was no faster with 2
+    #: threads than with 1 on a 50-image survey (5.8 → 6.8 s; 5.0 → 4.9 s): their batched
+    #: numpy steps are too small to leave the GIL for long (docs/scale.md).
     #: The model is the same up to rounding (threaded sums and factorizations add in another
     #: order).
     num_threads: int = -1
@@ -216,6 +216,9 @@ class ModelResult:
     metric: "MetricRefinementResult | None" = None
     verification: "VerificationStage | None" = None
     upgrade: "UpgradeChoice | None" = None
+    #: Why the projective reconstruction was built again from every valid triplet (empty:
+    #: the first, minimal cover gave this model); the summary names it.
+    rebuilt_because: str = ""
     #: Written to / returned by ``reconstruct`` (False: it failed verification and
     #: ``write_unverified`` is off; its images are then in ``MapperResult.unplaced``).
     written: bool = True
@@ -613,19 +616,22 @@ def reconstruct_component(
     problem = component_problem(data, tracks, graph, F, options, down_weighted)
     attempts = projective_attempts(options)
     best: ModelResult | None = None
+    why = ""
     for attempt, projective_options in enumerate(attempts):
         last = attempt == len(attempts) - 1
         m = _attempt(problem, projective_options, graph, data, options, timer, database_copy,
                      last)
-        if m is not None and (best is None or _agreement(m) > _agreement(best)):
-            best = m
+        if m is not None:
+            m.rebuilt_because = why
+            if best is None or _agreement(m) > _agreement(best):
+                best = m
         if best is not None and (best.verified or last):
             break
-        if m is not None:
-            logger.warning("the model fails verification (%s); building the projective "
-                           "reconstruction again from every valid triplet",
-                           m.verification.final.describe(
-                               {i: im.name for i, im in data.images.items()}, max_items=3))
+        why = ("the minimal cover gave no usable model (see the lines above)" if m is None else
+               "the first model failed verification: " + m.verification.final.describe(
+                   {i: im.name for i, im in data.images.items()}, max_items=3))
+        logger.warning("%s; building the projective reconstruction again from every valid "
+                       "triplet", why)
     if best is None:
         return None
     with timer("final BA"):
@@ -659,10 +665,8 @@ def _attempt(problem: ComponentProblem, projective_options: ProjectiveOptions,
     with timer("upgrade choice"):
         choice = choose_upgrade(problem, proj, sc, data, options)
     if not (choice.explains_core or last):
-        logger.warning("no metric upgrade explains half of the core observations (best %d of "
-                       "%d); building the projective reconstruction again from every valid "
-                       "triplet", choice.candidates[choice.chosen].explained,
-                       choice.core_observations)
+        logger.info("no metric upgrade explains half of the core observations (best %d of %d)",
+                    choice.candidates[choice.chosen].explained, choice.core_observations)
         return None
     with timer("metric refinement"):
         try:

@@ -36,9 +36,7 @@ before any suspect, and the suspects it needs are kept (``kept_for_connectivity`
 
 from __future__ import annotations
 
-import os
 import time
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -47,7 +45,6 @@ from scipy.sparse.csgraph import minimum_spanning_tree
 
 from ..estimators.admm import triplet_consistency
 from ..estimators.cameras import cameras_from_nview
-from ..estimators.linalg import SingleThreadedBLAS
 from ..log import logger
 from ..scene.nview import NViewMatrix, fundamental_from_cameras
 from .triplet_cover import triangles
@@ -78,8 +75,6 @@ class ViewGraphCleaningOptions:
     irls_iterations: int = 6
     #: Keep the suspects a spanning forest needs, so no image or component is cut off.
     keep_connected: bool = True
-    #: Threads over chunks of 1024 triplets (1: this thread; ≤ 0: all cores).
-    num_threads: int = 1
 
 
 @dataclass
@@ -261,23 +256,11 @@ def triplet_explained_fractions(F_px: NViewMatrix, N: np.ndarray, Xa_px: np.ndar
     frac = np.full((m, 3), np.nan)
     K = Xa_px.shape[1]
     chunk = 1024
-
-    def solve(c0: int) -> None:   # chunks write disjoint rows of frac
+    for c0 in range(0, m, chunk):
         sl = slice(c0, min(m, c0 + chunk))
         r = _refine(theta[sl].copy(), [x[sl] for x in Xa], [x[sl] for x in Xb], px[sl],
                     options.max_error_px, options.lm_iterations)
         frac[sl] = (np.abs(r).reshape(-1, 3, K) <= options.max_error_px).mean(axis=2)
-
-    starts = range(0, m, chunk)
-    threads = min(len(starts), (os.cpu_count() or 1) if options.num_threads <= 0
-                  else options.num_threads)
-    with SingleThreadedBLAS(threads > 1):
-        if threads > 1:
-            with ThreadPoolExecutor(threads, thread_name_prefix="cleaning") as pool:
-                list(pool.map(solve, starts))
-        else:
-            for c0 in starts:
-                solve(c0)
     frac[~ok] = np.nan
     return frac
 
