@@ -7,6 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from gpsfm_colmap.estimators import efns, kernels
 from gpsfm_colmap.estimators.efns import (
     EFNSOptions,
     efns_fundamental,
@@ -263,13 +264,17 @@ def test_bad_given_init_and_planar_scene():
     F, info = efns_fundamental(x1, x2)
     assert np.all(np.isfinite(F)) and info.rms_px < 1e-6
     assert info.converged == (info.status == "ok")
-    # noisy plane, started from a random F: recovered (retry from Taubin), cost <= Taubin-start
+    # noisy plane, started from a random F: recovered (retry from Taubin), cost <= Taubin-start.
+    # Whether EFNS also settles within max_inner here depends on rounding (the plane leaves X
+    # two near-null directions): the numpy route converges on these exact bits but not on 11 of
+    # 11 copies perturbed by 1e-13 px, the compiled route on 3 of 12; so only say-so is asked.
     y1 = x1 + rng.normal(0, 0.5, x1.shape)
     y2 = x2 + rng.normal(0, 0.5, x2.shape)
     F_bad = rng.normal(size=(3, 3))
     F, info = efns_fundamental(y1, y2, F_init=F_bad, options=EFNSOptions(init="given"))
     F_t, info_t = efns_fundamental(y1, y2)
-    assert info.converged and info.rms_px < 1.0 < info.rms_px_init
+    assert info.rms_px < 1.0 < info.rms_px_init
+    assert info.converged == (info.status == "ok")
     assert info.cost_px2 <= info_t.cost_px2 * (1 + 1e-9)
 
 
@@ -337,3 +342,157 @@ def test_threads_give_the_same_estimates():
                                                                   num_threads=2))
     np.testing.assert_array_equal(F1, F2)
     assert [a.cost_px2 for a in i1] == [b.cost_px2 for b in i2]
+
+
+# ---------------------------------------------------------------------------------------------
+# the compiled (numba) route against the numpy route (the reference)
+
+needs_numba = pytest.mark.skipif(not kernels.available(), reason="numba not available")
+
+#: Option sets the two routes are compared on (the mapper's first), with the least share of
+#: pairs whose numpy answer is reproducible (:func:`_numpy_spread`) and whether the iteration
+#: counts must agree too.  Without centring (the last) the fits are ill-conditioned: many are
+#: not reproducible, and on the others the last EFNS step lands within the eigen-solvers' own
+#: error of the tolerance 1e-10 (LAPACK's in numpy, Jacobi's in the kernel), so one iteration
+#: more or less is rounding there.
+ROUTE_CASES = {
+    "mapper": (EFNSOptions(init="given", outlier_sigmas=3.0, max_drop_rounds=1), 0.6, True),
+    "taubin_all_points": (EFNSOptions(), 0.6, True),
+    "fixed_threshold": (EFNSOptions(outlier_threshold_px=3.0), 0.6, True),
+    "sampson_midpoint": (EFNSOptions(ml=False, step="midpoint", outlier_sigmas=3.0,
+                                     max_drop_rounds=2), 0.6, True),
+    "ls_subset": (EFNSOptions(init="ls", center=False, outlier_sigmas=2.5, max_points=150),
+                  0.3, False),
+}
+
+
+def _pairs_with_outliers(seed: int, n_pairs: int = 14):
+    """Noisy pairs (0.7 px) of 40-400 matches, ~10 % wrong matches 2-4 px off their epipolar
+    line and a few 15-40 px off, with 8-point starts; plus a degenerate pair (5 points) and
+    one with a NaN."""
+    rng = np.random.default_rng(seed)
+    xs1, xs2, F0 = [], [], []
+    for _ in range(n_pairs):
+        x1, x2, Ft = two_view_scene(rng, n=int(rng.integers(40, 400)))
+        y1 = x1 + rng.normal(0, 0.7, x1.shape)
+        y2, _ = _band_outliers(rng, x1, x2 + rng.normal(0, 0.7, x2.shape), Ft)
+        gross = rng.choice(len(y2), 3, replace=False)
+        y2[gross] += rng.uniform(15, 40, (3, 2)) * rng.choice([-1, 1], (3, 2))
+        xs1.append(y1)
+        xs2.append(y2)
+        F0.append(eight_point(y1, y2))
+    bad = xs1[0].copy()
+    bad[2] = np.nan
+    return xs1 + [xs1[1][:5], bad], xs2 + [xs2[1][:5], xs2[0]], F0 + [F0[1], F0[0]]
+
+
+def _run(monkeypatch, numpy_route: bool, xs1, xs2, F0, opts):
+    if numpy_route:
+        monkeypatch.setenv("GPSFM_NO_NUMBA", "1")
+    else:
+        monkeypatch.delenv("GPSFM_NO_NUMBA", raising=False)
+    try:
+        return efns_fundamental_batch(xs1, xs2, F_inits=F0, options=opts)
+    finally:
+        monkeypatch.delenv("GPSFM_NO_NUMBA", raising=False)
+
+
+def _counts(info) -> tuple:
+    return info.outer_rounds, info.inner_iterations, info.status
+
+
+#: The input change (px) of :func:`_numpy_spread`: far below any real noise, and enough to
+#: flip the iteration count of a pair whose count follows the rounding (with two copies of
+#: 1e-13 px one such pair passed as reproducible; four copies of either size catch all in 16
+#: seeds × 5 option sets).
+PERTURB_PX = 1e-11
+
+
+def _numpy_spread(monkeypatch, xs1, xs2, F0, opts, Fa, infos):
+    """How reproducible each pair's numpy-route answer is: four copies of the input perturbed by
+    ``PERTURB_PX``.  Returns ``stable`` (K,) — converged with the same iteration counts and status
+    every time (the others, slow ill-conditioned fits of hundreds of iterations or none
+    settling, follow the rounding of every sum, which no other summation order reproduces) —
+    and the largest change of F (sign-aligned), of the cost and of the threshold (relative)."""
+    stable = np.array([i.converged for i in infos])
+    dF, dc, dt = (np.zeros(len(infos)) for _ in range(3))
+    for seed in range(4):
+        rng = np.random.default_rng(seed)
+        Fc, ic = _run(monkeypatch, True, [x + rng.normal(0, PERTURB_PX, x.shape) for x in xs1],
+                      xs2, F0, opts)
+        for k, (a, c) in enumerate(zip(infos, ic)):
+            stable[k] &= _counts(a) == _counts(c)
+            if stable[k]:
+                dF[k] = max(dF[k], sign_dist(Fa[k], Fc[k]))
+                dc[k] = max(dc[k], abs(c.cost_px2 / a.cost_px2 - 1))
+                if a.threshold_px is not None:
+                    dt[k] = max(dt[k], abs(c.threshold_px / a.threshold_px - 1))
+    return stable, dF, dc, dt
+
+
+@needs_numba
+@pytest.mark.parametrize("case", list(ROUTE_CASES))
+def test_compiled_route_matches_numpy(monkeypatch, case):
+    """Both routes: the same iteration counts, statuses and inlier masks, and F, costs and
+    thresholds as close as the numpy route is to itself under a ``PERTURB_PX`` change of the
+    input (and to 1e-9 at least), on every pair whose numpy answer is reproducible (most);
+    degenerate pairs alike."""
+    opts, min_stable, same_counts = ROUTE_CASES[case]
+    xs1, xs2, F0 = _pairs_with_outliers(11)
+    Fa, ia = _run(monkeypatch, True, xs1, xs2, F0, opts)
+    Fb, ib = _run(monkeypatch, False, xs1, xs2, F0, opts)
+    stable, dF, dc, dt = _numpy_spread(monkeypatch, xs1, xs2, F0, opts, Fa, ia)
+    assert stable.sum() >= min_stable * len(stable)
+    assert np.all(np.isfinite(Fb))
+    for k, (a, b) in enumerate(zip(ia, ib)):
+        if a.status == "degenerate":
+            assert b.status == "degenerate" and a.n_used == b.n_used
+            np.testing.assert_allclose(Fb[k], Fa[k], rtol=0, atol=1e-15)   # the unit F_init
+            np.testing.assert_array_equal(a.inlier_mask, b.inlier_mask)
+        if not stable[k]:
+            continue
+        assert b.status == a.status and b.converged, k
+        if same_counts:
+            assert _counts(a) == _counts(b), k
+        assert a.n_used == b.n_used and a.n_dropped == b.n_dropped, k
+        np.testing.assert_array_equal(a.inlier_mask, b.inlier_mask)
+        assert (a.threshold_px is None) == (b.threshold_px is None), k
+        if a.threshold_px is not None:
+            assert b.threshold_px == pytest.approx(a.threshold_px, rel=max(1e-9, 10 * dt[k]))
+        assert b.cost_px2 == pytest.approx(a.cost_px2, rel=max(1e-9, 10 * dc[k]))
+        assert b.rms_px_init == pytest.approx(a.rms_px_init, rel=1e-9)
+        assert sign_dist(Fa[k], Fb[k]) < max(1e-9, 10 * dF[k]), k
+        assert np.sum(Fa[k] * Fb[k]) > 0, k
+
+
+@needs_numba
+def test_compiled_route_threads_give_the_same_estimates():
+    """The compiled route over 1, 2 or 3 threads (blocks of pairs): identical answers."""
+    xs1, xs2, F0 = _pairs_with_outliers(12, n_pairs=10)
+    opts = ROUTE_CASES["mapper"][0]
+    F1, i1 = efns_fundamental_batch(xs1, xs2, F_inits=F0, options=opts)
+    for threads in (2, 3):
+        F2, i2 = efns_fundamental_batch(
+            xs1, xs2, F_inits=F0,
+            options=EFNSOptions(**{**opts.__dict__, "num_threads": threads}))
+        np.testing.assert_array_equal(F1, F2)
+        for a, b in zip(i1, i2):
+            assert _counts(a) == _counts(b)
+            np.testing.assert_equal([a.cost_px2, a.rms_px_init], [b.cost_px2, b.rms_px_init])
+            np.testing.assert_array_equal(a.inlier_mask, b.inlier_mask)
+
+
+@needs_numba
+def test_compiled_route_is_the_default(monkeypatch):
+    """With numba available the numpy route is not used (GPSFM_NO_NUMBA=1 selects it)."""
+    def fail(*args):
+        raise AssertionError("numpy route used")
+
+    monkeypatch.setattr(efns, "_solve_numpy", fail)
+    rng = np.random.default_rng(2)
+    x1, x2, Ft = two_view_scene(rng, n=60)
+    F, info = efns_fundamental(x1, x2)
+    assert info.converged and sign_dist(F, Ft) < 1e-10
+    monkeypatch.setenv("GPSFM_NO_NUMBA", "1")
+    with pytest.raises(AssertionError, match="numpy route"):
+        efns_fundamental(x1, x2)

@@ -26,12 +26,39 @@ Y = P_u† X P_u†; v1, v2 = eigenvectors of Y for the two smallest |eigenvalue
 u ← N[u + u'], or by default the normal-relaxed step with the same fixed point, see
 ``_NORMAL_RELAX``).  The strict ML estimate is the fixed point of both loops.
 
-Batching: pairs are sorted by size and grouped into chunks of bounded padded size (masked
-padding, <= ~30 % waste).  Within a chunk, ξ* and the J_k are stacked once per outer round into
-Z (K, 5N, 9); one batched product Z u gives (u, ξ*) and (u, V0u), one batched GEMM
-Zᵀ diag(s) Z gives X = M − L, and one batched ``eigh`` of (K, 9, 9) does the eigen-solves.  Pairs
-that have converged leave the working set.  The Python overhead of an iteration is shared by
-all pairs of the chunk (pays for small pairs: ~3-4x for 120 points; neutral for ~2000).
+Two routes, the same answers
+----------------------------
+*Compiled* (default when numba imports; :func:`_solve_compiled`, kernels in
+:mod:`.kernels`): every pair is fitted alone, start to finish (EFNS, corrections, outlier
+dropping, rank 2, costs, F in pixels), in one compiled pass; blocks of pairs run on
+``num_threads`` Python threads (the kernel releases the GIL; each pair writes its own rows, so
+the thread count changes nothing).  Why: with the mapper's options (given start, 3 σ̂ dropping,
+one refit) on 400-match pairs the numpy route below costs ~15-19 ms a pair on one core, and a
+profile (200 pairs of 300-500 matches) puts ~55 % in ``_efns_inner`` — mostly the batched
+(K, 9, 5N) @ (K, 5N, 9) products and (K, 5, N) temporaries, ~6 % in its 9×9 ``eigh`` — ~30 %
+in ``_optimal_correction_n`` (740 correction steps: a chunk steps until its slowest pair has
+settled) and 0.1-0.5 ms a pair in numpy calls on 3×3 arrays (``_normalised_inputs``,
+``_pixel_F``).  The kernel needs no Z (X = M − L is summed from ξ* and the points), steps
+each pair's corrections only until that pair settles, and solves the eigen-problem by Jacobi
+rotations started from the previous iteration's eigenvectors: ~0.45-0.9 ms a pair (30-40x).
+The first call compiles for ~40-70 s (then numba's on-disk cache: ~1 s a process).
+
+Both routes run the same algorithm with the same tests and tolerances, so they agree to
+rounding: F to ~1e-11 (sign-aligned) and the same iteration counts, statuses and inlier masks
+wherever the numpy route is itself reproducible (tests/test_efns.py); slow, ill-conditioned
+fits (hundreds of iterations, near-planar scenes) follow the rounding of every sum, and there
+the counts — on a noisy plane even whether EFNS settles within ``max_inner`` — may differ, as
+they do in the numpy route for a 1e-13 px change of the input.  Per pair instead of per chunk:
+a Taubin start whose M is not positive definite falls back to least squares for that pair
+alone (the numpy route: for its chunk).
+
+*numpy* (:func:`_solve_numpy`; ``GPSFM_NO_NUMBA=1`` or no numba; the reference): pairs are
+sorted by size and grouped into chunks of bounded padded size (masked padding, <= ~30 %
+waste).  Within a chunk, ξ* and the J_k are stacked once per outer round into Z (K, 5N, 9); one
+batched product Z u gives (u, ξ*) and (u, V0u), one batched GEMM Zᵀ diag(s) Z gives X = M − L,
+and one batched ``eigh`` of (K, 9, 9) does the eigen-solves.  Pairs that have converged leave
+the working set.  The Python overhead of an iteration is shared by all pairs of the chunk
+(pays for small pairs: ~3-4x for 120 points; neutral for ~2000).
 """
 
 from __future__ import annotations
@@ -44,6 +71,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..log import logger, progress
+from . import kernels
 from .linalg import SingleThreadedBLAS, normalize_rows
 
 __all__ = [
@@ -689,6 +717,20 @@ def efns_fundamental_batch(
         F_inits = [None] * K
     if len(F_inits) != K:
         raise ValueError("F_inits must have one entry per pair")
+    solve = _solve_compiled if kernels.available() else _solve_numpy
+    Fs, infos, Fgiven, subsets, idx_valid = solve(x1s, x2s, F_inits, opts)
+    retry = [k for k in idx_valid if not infos[k].converged]
+    if retry and opts.retry_midpoint:
+        _retry_failures(retry, x1s, x2s, Fgiven, Fs, infos, opts)
+    _full_inlier_masks(subsets, x1s, x2s, Fs, infos)
+    return Fs, infos
+
+
+def _solve_numpy(x1s, x2s, F_inits, opts: EFNSOptions):
+    """The batched numpy route (the reference; ``GPSFM_NO_NUMBA=1`` or no numba): padded
+    chunks, a thread per chunk.  Returns ``(Fs (K, 3, 3), infos, Fgiven, subsets, idx_valid)``
+    as used by :func:`efns_fundamental_batch`."""
+    K = len(x1s)
     Fs = np.zeros((K, 3, 3))
     infos = [EFNSInfo() for _ in range(K)]
     norm, Fgiven, subsets = _normalised_inputs(x1s, x2s, F_inits, opts, Fs, infos)
@@ -710,12 +752,189 @@ def efns_fundamental_batch(
         else:
             for ks in progress(chunks, desc="EFNS", total=len(chunks), unit="chunk"):
                 _solve_chunk(ks, norm, Fgiven, Fs, infos, opts)
+    return Fs, infos, Fgiven, subsets, idx_valid
 
-    retry = [k for k in idx_valid if not infos[k].converged]
-    if retry and opts.retry_midpoint:
-        _retry_failures(retry, x1s, x2s, Fgiven, Fs, infos, opts)
-    _full_inlier_masks(subsets, x1s, x2s, Fs, infos)
-    return Fs, infos
+
+#: Points per call of the compiled kernel (one progress step; the pairs of a call are spread
+#: over the threads).
+_COMPILED_BLOCK_POINTS = 1 << 17
+
+
+def _taubin_rows(M: np.ndarray, NT: np.ndarray) -> np.ndarray:
+    """:func:`_taubin_init` of (K, 9, 9) stacks, batched, except that a pair whose M is not
+    positive definite gets its own least-squares start (the numpy route gives its whole chunk
+    the LS start then): (K, 9)."""
+    tr = np.trace(M, axis1=1, axis2=2)
+    Mr = M + (1e-13 * np.maximum(tr, 1e-300))[:, None, None] * np.eye(9)
+    try:
+        np.linalg.cholesky(Mr)
+    except np.linalg.LinAlgError:
+        return np.concatenate([_taubin_init(M[i:i + 1], NT[i:i + 1]) for i in range(len(M))])
+    return _taubin_init(M, NT)
+
+
+def _compiled_starts(opts: EFNSOptions, prep: dict, given: np.ndarray, args: tuple
+                     ) -> np.ndarray:
+    """(K, 9) starts u0 of the compiled route (as :func:`_initial_u`, per pair): the given F
+    where ``given``, else least squares or Taubin; least squares where not finite.  ``args``
+    re-runs :func:`kernels.efns_prepare` for the moments if they are needed only now."""
+    valid = prep["valid"]
+    u0 = np.zeros((len(valid), 9))
+    u0[given] = prep["ug"][given]
+    other = valid & ~given
+    if other.any():
+        M, NT = prep["M"][other], prep["NT"][other]
+        u0[other] = _ls_init(M) if opts.init == "ls" else _taubin_rows(M, NT)
+    bad = valid & ~np.all(np.isfinite(u0), axis=1)
+    if bad.any():
+        if prep["M"] is None:
+            prep["M"] = kernels.efns_prepare(*args, need_moments=True)["M"]
+        u0[bad] = _ls_init(prep["M"][bad])
+    return u0
+
+
+def _compiled_finish(r: dict, opts: EFNSOptions, G: np.ndarray, has_g: np.ndarray,
+                     F_unit: np.ndarray) -> np.ndarray:
+    """The kernel's F (K, 3, 3) as :func:`_pixel_F` leaves it, vectorised: sign-aligned to the
+    given F (else largest entry positive), the unit given F (``F_unit``, zeros without one)
+    where not finite.  Sets ``r["status"]`` (K,) object, ``r["converged"]`` (K,) bool."""
+    F = r["F"].copy()
+    status = np.full(len(F), "ok", dtype=object)
+    status[~r["ok"]] = "max_outer"
+    status[~r["inner_ok"]] = "max_inner"
+    conv = r["ok"].copy()
+    fin = r["finite"] & np.all(np.isfinite(F), axis=(1, 2)) & np.isfinite(r["cost"])
+    bad = r["valid"] & ~fin
+    status[bad], conv[bad] = "non_finite", False
+    F[bad] = F_unit[bad]
+    gv = r["valid"] & fin & has_g
+    c_init = r["cost_init"]
+    with np.errstate(invalid="ignore"):
+        flip = gv & (np.einsum("kij,kij->k", F, np.where(has_g[:, None, None], G, 0.0)) < 0)
+        F[flip] = -F[flip]
+        worse = r["cost"] > c_init * (1 + 1e-9) + 1e-12
+    if opts.check_against_init:
+        wt = gv & np.isfinite(c_init) & worse
+        status[wt], conv[wt] = "worse_than_init", False
+    ng = r["valid"] & fin & ~has_g
+    if ng.any():
+        Fr = F[ng].reshape(-1, 9)
+        Fr *= np.sign(Fr[np.arange(len(Fr)), np.argmax(np.abs(Fr), axis=1)])[:, None]
+        F[ng] = Fr.reshape(-1, 3, 3)
+    r["status"], r["converged"] = status, conv
+    return F
+
+
+def _solve_compiled(x1s, x2s, F_inits, opts: EFNSOptions):
+    """The compiled route (:func:`kernels.efns_solve`): every pair fitted on its own in one
+    compiled pass (no chunks, no padding), the Python around it vectorised over the pairs.
+    Same answers as :func:`_solve_numpy` to rounding; returns the same tuple."""
+    K = len(x1s)
+    Fs = np.zeros((K, 3, 3))
+    X1 = [np.asarray(a, float).reshape(-1, 2) for a in x1s]
+    X2 = [np.asarray(a, float).reshape(-1, 2) for a in x2s]
+    # the given F: used when finite and non-zero (as _normalised_inputs)
+    G = np.full((K, 3, 3), np.nan)
+    for k, Fi in enumerate(F_inits):
+        if Fi is not None:
+            G[k] = np.asarray(Fi, float).reshape(3, 3)
+    with np.errstate(invalid="ignore", over="ignore"):
+        gnorm = np.sqrt(np.einsum("kij,kij->k", G, G))
+        usable = np.all(np.isfinite(G), axis=(1, 2)) & (gnorm > 0)
+    Fs[usable] = G[usable] / gnorm[usable, None, None]
+    Fgiven = [G[k] if usable[k] else None for k in range(K)]
+    subsets: dict[int, np.ndarray] = {}
+    if opts.max_points:
+        for k in range(K):
+            if len(X1[k]) > opts.max_points and len(X2[k]) == len(X1[k]):
+                sub = np.sort(np.random.default_rng(k).choice(len(X1[k]), opts.max_points,
+                                                               replace=False))
+                subsets[k] = sub
+                X1[k], X2[k] = X1[k][sub], X2[k][sub]
+    n1 = np.array([len(a) for a in X1], np.int64)
+    n2 = np.array([len(a) for a in X2], np.int64)
+    ck = np.flatnonzero((n1 == n2) & (n1 >= _MIN_POINTS))   # candidates; the rest degenerate
+    start = np.zeros(len(ck) + 1, np.int64)
+    np.cumsum(n1[ck], out=start[1:])
+    x1 = np.concatenate([X1[k] for k in ck]) if len(ck) else np.zeros((0, 2))
+    x2 = np.concatenate([X2[k] for k in ck]) if len(ck) else np.zeros((0, 2))
+    has_g = usable[ck]
+    given = has_g & (opts.init == "given")
+    args = (x1, x2, start, G[ck], has_g, opts.f0, opts.center)
+    prep = kernels.efns_prepare(*args, need_moments=not given.all())
+    u0 = _compiled_starts(opts, prep, given & prep["valid"], args)
+
+    dropping = opts.outlier_threshold_px is not None or bool(opts.outlier_sigmas)
+    hi = np.inf if opts.outlier_threshold_px is None else opts.outlier_threshold_px / opts.f0
+    kw = dict(f0=opts.f0, ml=opts.ml, max_outer=opts.max_outer,
+              midpoint=opts.step == "midpoint", relax_below=opts.relax_below,
+              max_inner=opts.max_inner, tol=opts.tol, tol_outer=opts.tol_outer,
+              dropping=dropping, max_drop_rounds=opts.max_drop_rounds,
+              sigmas=float(opts.outlier_sigmas or 0.0), min_thr=opts.outlier_min_px / opts.f0,
+              hi_thr=hi)
+    threads = (os.cpu_count() or 1) if opts.num_threads <= 0 else opts.num_threads
+    threads = max(1, min(threads, len(ck)))
+    # blocks of pairs: a progress step each, and a unit of work for the threads (the kernel
+    # releases the GIL; every pair writes its own rows, so the thread count changes nothing)
+    size = min(_COMPILED_BLOCK_POINTS, max(1, int(start[-1]) // (4 * threads)))
+    bounds = [0]
+    for j in range(1, len(ck) + 1):
+        if start[j] - start[bounds[-1]] >= size or j == len(ck):
+            bounds.append(j)
+    r = kernels.efns_outputs(len(ck), len(x1))
+
+    def block(b: int) -> None:
+        kernels.efns_solve(prep["y1"], prep["y2"], start, prep["valid"], u0, prep["ug"], has_g,
+                           prep["centers"], out=r, rows=(bounds[b], bounds[b + 1]), **kw)
+
+    n_blocks = len(bounds) - 1
+    if threads > 1:
+        with ThreadPoolExecutor(threads, thread_name_prefix="efns") as pool:
+            jobs = [pool.submit(block, b) for b in range(n_blocks)]
+            for job in progress(as_completed(jobs), desc="EFNS", total=n_blocks, unit="block"):
+                job.result()
+    else:
+        for b in progress(range(n_blocks), desc="EFNS", total=n_blocks, unit="block"):
+            block(b)
+    r = kernels.efns_fields(r)
+    infos = [EFNSInfo() for _ in range(K)]
+    idx_valid = ck[prep["valid"]]
+    degenerate = np.ones(K, bool)
+    degenerate[idx_valid] = False
+    for k in np.flatnonzero(degenerate).tolist():
+        infos[k].inlier_mask = np.ones(n1[k], bool)
+        infos[k].status = "degenerate"
+        infos[k].n_used = int(n1[k])
+    if not len(idx_valid):
+        return Fs, infos, Fgiven, subsets, idx_valid
+    r["valid"] = prep["valid"]
+    F = _compiled_finish(r, opts, G[ck], has_g, Fs[ck])
+    masks = np.split(r["keep"], start[1:-1])
+    n_used = r["n_used"]
+    rms = np.sqrt(r["cost"] / np.maximum(n_used, 1))
+    rms_init = np.sqrt(r["cost_init"] / np.maximum(n_used, 1))
+    thr_px = (np.sqrt(r["thr2"]) * opts.f0).tolist()
+    with_thr = dropping and opts.max_drop_rounds >= 1
+    cols = zip(np.flatnonzero(prep["valid"]).tolist(), idx_valid.tolist())
+    outer, inner, conv = r["outer"].tolist(), r["inner"].tolist(), r["converged"].tolist()
+    cost, rms, rms_init = r["cost"].tolist(), rms.tolist(), rms_init.tolist()
+    n_used, status = n_used.tolist(), r["status"].tolist()
+    for j, k in cols:
+        info = infos[k]
+        info.inlier_mask = masks[j].copy()   # its own array, as the numpy route gives
+        info.n_used = n_used[j]
+        info.n_dropped = int(n1[k]) - n_used[j]
+        info.outer_rounds, info.inner_iterations = outer[j], inner[j]
+        info.converged, info.status = conv[j], status[j]
+        info.cost_px2, info.rms_px = cost[j], rms[j]
+        if with_thr:
+            info.threshold_px = thr_px[j]
+        if has_g[j] and status[j] != "non_finite":
+            info.rms_px_init = rms_init[j]
+        Fs[k] = F[j]
+        if not conv[j]:
+            logger.debug("EFNS pair %d: %s", k, status[j])
+    return Fs, infos, Fgiven, subsets, idx_valid
 
 
 def _drop_thresholds(dist2: np.ndarray, w: np.ndarray, opts: EFNSOptions) -> np.ndarray:
