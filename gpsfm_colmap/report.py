@@ -990,6 +990,10 @@ def log_summary(result: MapperResult, write_unverified: bool = False) -> None:
             status = "not verified (--verify 0)"
         if m.rebuilt_because:
             status += f"; built again from every valid triplet ({m.rebuilt_because})"
+        repaired = getattr(m.projective, "repaired", None)
+        if repaired:
+            status += (f"; {len(repaired)} projective camera(s) placed again by resection "
+                       "after the projective BA")
         lines.append(
             f"  {label}: {rec.num_reg_images()}/{n_images} images, "
             f"{rec.num_points3D()} points, {rec.compute_num_observations()} observations, "

@@ -30,6 +30,7 @@ from ..estimators.projective_ba import (
     ProjectiveBAOptions,
     projective_bundle_adjustment,
 )
+from ..estimators.resection import ResectionOptions, projective_resection
 from ..estimators.triangulation import TriangulationOptions, triangulate_tracks
 from ..log import StageTimer, logger
 from ..processors.triplet_cover import TripletCoverOptions, build_triplet_cover
@@ -67,6 +68,22 @@ class ProjectiveOptions:
     # tracks are then re-triangulated from the new cameras.
     ba_warmup_tracks_per_view: int | None = 300
     run_ba: bool = True
+    # Repair after the BA (off by default): a camera whose median reprojection error is above
+    # this (pixels, and above 3× the median camera's) is placed again by projective resection
+    # from the points of the cameras that agree, then the BA runs once more; one that cannot be
+    # re-placed is left out (unplaced).  On a 198-image aerial survey the ADMM put 18 of 198
+    # cameras hundreds of pixels off and one round re-placed 13 of them, but the survey still
+    # fails later (self-calibration); on castle-P30 (one thread) it left 3 cameras out and the
+    # mapper then wrote a model with one image 15° off that passed verification, where without
+    # it the model is right (docs/method.md).  3.0 turns it on.
+    repair_max_error_px: float | None = None
+    # at most this fraction of the registered cameras is re-placed (more: the frame itself is
+    # wrong, which the repair cannot mend; it is left to the mapper's checks)
+    repair_max_fraction: float = 0.5
+    # at most this many repair rounds, each followed by the BA (a camera re-placed next to a
+    # wrong one can need a second: the wrong one's points pulled it)
+    repair_rounds: int = 2
+    resection: ResectionOptions = field(default_factory=ResectionOptions)
 
 
 @dataclass
@@ -91,6 +108,8 @@ class ProjectiveResult:
                      tracks).
     ba_stages:       per BA stage: loss_scale_px, n_observations, iterations, initial_cost,
                      final_cost, seconds.
+    repaired:        view → its median reprojection error (px) after the first BA, for the
+                     views the repair placed again by resection (removed ones are in unplaced).
     """
 
     P: np.ndarray
@@ -113,6 +132,7 @@ class ProjectiveResult:
     ba_iterations: int = 0
     ba_info: ProjectiveBAInfo | None = None
     ba_stages: list[dict[str, float]] = field(default_factory=list)
+    repaired: dict[int, float] = field(default_factory=dict)
 
     @property
     def mean_reprojection_error_px(self) -> float:
@@ -377,6 +397,70 @@ def _triangulate_refine(P_n, registered, N, obs_view, obs_track, xy_n, n_tracks:
     return X, track_ok, resid_px, ba_info, ba_stages
 
 
+def _per_view_median(values: np.ndarray, obs_view: np.ndarray, n_views: int) -> np.ndarray:
+    """(n_views,) median of the finite ``values`` (n_obs,) of each view; NaN where none."""
+    ok = np.isfinite(values)
+    v, x = obs_view[ok], values[ok]
+    order = np.lexsort((x, v))
+    v, x = v[order], x[order]
+    start = np.searchsorted(v, np.arange(n_views))
+    cnt = np.bincount(v, minlength=n_views)
+    med = np.full(n_views, np.nan)
+    has = cnt > 0
+    lo = start + (cnt - 1) // 2
+    hi = start + cnt // 2
+    med[has] = 0.5 * (x[lo[has]] + x[hi[has]])
+    return med
+
+
+def _repair_cameras(P_n, registered, resid_px, N, obs_view, obs_track, xy_n, n_tracks: int,
+                    unplaced: dict[int, str], opt: ProjectiveOptions) -> dict[int, float]:
+    """Re-place the cameras that disagree with their tracks after the BA (in place).
+
+    A registered view whose median reprojection error is above ``opt.repair_max_error_px`` and
+    3× the median view's is estimated again by :func:`projective_resection` from the points
+    triangulated with the other views; a view that cannot be re-placed is unregistered (its
+    reason in ``unplaced``).  Returns view → its median error before (px) for the re-placed
+    views; ``P_n`` (n_views, 3, 4) normalised cameras and ``registered`` are updated.
+    """
+    n_views = len(P_n)
+    med = _per_view_median(resid_px, obs_view, n_views)
+    reg = registered & np.isfinite(med)
+    if reg.sum() < 4:
+        return {}
+    thr = max(float(opt.repair_max_error_px), 3.0 * float(np.median(med[reg])))
+    bad = reg & (med > thr)
+    if not bad.any():
+        return {}
+    if bad.sum() > opt.repair_max_fraction * reg.sum():
+        logger.warning("projective reconstruction: %d of %d cameras have a median reprojection "
+                       "error above %.3g px; too many to re-place", int(bad.sum()),
+                       int(reg.sum()), thr)
+        return {}
+    good = registered & ~bad
+    X, ok = triangulate_tracks(P_n, obs_view, obs_track, xy_n, n_tracks, opt.triangulation,
+                               obs_mask=good[obs_view])
+    px_scale = 1.0 / np.sqrt(np.abs(N[:, 0, 0] * N[:, 1, 1]))
+    repaired: dict[int, float] = {}
+    for v in np.flatnonzero(bad):
+        sel = np.flatnonzero((obs_view == v) & ok[obs_track])
+        P, inl = projective_resection(X[obs_track[sel]], xy_n[sel], thr / px_scale[v],
+                                      opt.resection)
+        if P is None:
+            registered[v] = False
+            P_n[v] = np.nan
+            unplaced[int(v)] = (f"its camera disagreed with its tracks after the projective BA "
+                                f"(median error {med[v]:.3g} px) and re-placing it from "
+                                f"{len(sel)} points failed")
+        else:
+            P_n[v] = P
+            repaired[int(v)] = float(med[v])
+    logger.info("projective repair: %d cameras with a median reprojection error above %.3g px; "
+                "%d re-placed by resection, %d left out", int(bad.sum()), thr, len(repaired),
+                int(bad.sum()) - len(repaired))
+    return repaired
+
+
 def projective_reconstruction(F_hat: dict[tuple[int, int], np.ndarray],
                               weights: dict[tuple[int, int], float],
                               obs_view: np.ndarray, obs_track: np.ndarray, obs_xy: np.ndarray,
@@ -419,6 +503,21 @@ def projective_reconstruction(F_hat: dict[tuple[int, int], np.ndarray],
         unplaced.setdefault(int(v), "its triplets gave no valid cameras")
     X, track_ok, resid_px, ba_info, ba_stages = _triangulate_refine(
         P_n, registered, N, obs_view, obs_track, xy_n, n_tracks, n_obs, opt, timer)
+    repaired: dict[int, float] = {}
+    for _round in range(opt.repair_rounds if opt.run_ba and opt.repair_max_error_px else 0):
+        before = registered.copy()
+        with timer("repair"):
+            new = _repair_cameras(P_n, registered, resid_px, N, obs_view, obs_track, xy_n,
+                                  n_tracks, unplaced, opt)
+        if not new and (registered == before).all():
+            break
+        for v, e in new.items():
+            repaired.setdefault(v, e)
+        # the BA again, with the new cameras (one re-placed next to a wrong one can need a
+        # second round: the wrong one's points pulled it)
+        X, track_ok, resid_px, ba_info, stages = _triangulate_refine(
+            P_n, registered, N, obs_view, obs_track, xy_n, n_tracks, n_obs, opt, timer)
+        ba_stages = ba_stages + stages
     # Step 6, denormalise: P_i ← N_i⁻¹ P_i (X is unchanged: the 3-D frame is the same).
     P = np.linalg.inv(N) @ P_n
     P /= np.linalg.norm(P, axis=(1, 2), keepdims=True)
@@ -431,5 +530,5 @@ def projective_reconstruction(F_hat: dict[tuple[int, int], np.ndarray],
         triplet_sigma_ratio=sig, track_ok=track_ok, normalization=N, admm_iterations=admm_iters,
         ba_initial_cost=float(getattr(ba_info, "initial_cost", np.nan)),
         ba_final_cost=float(getattr(ba_info, "final_cost", np.nan)),
-        ba_stages=ba_stages,
+        ba_stages=ba_stages, repaired=repaired,
         ba_iterations=int(getattr(ba_info, "iterations", 0)), ba_info=ba_info)

@@ -491,13 +491,16 @@ def metric_refinement(rec: pycolmap.Reconstruction, options: MetricBAOptions | N
         rinfo["filtered_negative_depth"] = int(
             obs_manager.filter_observations_with_negative_depth())
         bad_frames = obs_manager.filter_frames(0.1, 10.0, 1.0, o.min_num_observations_per_image)
+        removed: list[int] = []
         for frame_id in bad_frames:
-            frame = rec.frame(frame_id)
-            ids = [d.id for d in frame.data_ids]
-            logger.warning("metric refinement: deregistering image(s) %s (bogus camera or too "
-                           "few observations)", ids)
+            removed += [d.id for d in rec.frame(frame_id).data_ids]
             obs_manager.deregister_frame(frame_id)
-            info["deregistered_image_ids"] += ids
+        if removed:   # one line for all of them: a failed model can lose every image here
+            shown = ", ".join(map(str, removed[:10])) + (
+                f" and {len(removed) - 10} more" if len(removed) > 10 else "")
+            logger.warning("metric refinement: deregistering %d image(s) (bogus camera or too "
+                           "few observations): %s", len(removed), shown)
+            info["deregistered_image_ids"] += removed
         if tri is not None and not last and not o.triangulate_first:
             triangulate(rinfo)
         rinfo.update(_stats(rec))
