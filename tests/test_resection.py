@@ -5,7 +5,11 @@ from __future__ import annotations
 
 import numpy as np
 
-from gpsfm_colmap.controllers.projective import ProjectiveOptions, _repair_cameras
+from gpsfm_colmap.controllers.projective import (
+    ProjectiveOptions,
+    _repair_cameras,
+    projective_reconstruction,
+)
 from gpsfm_colmap.estimators.resection import dlt_camera, projective_resection
 from synthetic import look_at
 
@@ -128,7 +132,6 @@ def test_repair_does_not_touch_a_model_that_is_mostly_wrong():
 
 def test_repair_is_off_by_default_and_idle_on_a_good_reconstruction():
     from test_projective_core import synthetic
-    from gpsfm_colmap.controllers.projective import projective_reconstruction
 
     assert ProjectiveOptions().repair_max_error_px is None
     F, w, v, t, xy, n, _, _ = synthetic(n=8, noise=0.5, seed=1)
