@@ -149,3 +149,17 @@ def test_image_in_no_triplet_is_placed_by_absolute_pose(tmp_path):
     acc = compare_to_ground_truth(rec, gt)
     assert acc["registered"] == gt.num_reg_images()
     assert acc["rot_max_deg"] < 1.0
+
+
+def test_num_threads_reaches_the_stages_without_touching_the_callers_options():
+    from gpsfm_colmap.controllers.mapper import _with_threads
+    from gpsfm_colmap.estimators import kernels
+
+    opts = MapperOptions(num_threads=2)
+    used = _with_threads(opts)
+    assert used.metric_ba.num_threads == 2
+    assert used.efns.num_threads == (2 if kernels.available() else opts.efns.num_threads)
+    fresh = MapperOptions()
+    assert opts.efns.num_threads == fresh.efns.num_threads
+    assert opts.metric_ba.num_threads == fresh.metric_ba.num_threads
+    kernels.set_num_threads(-1)

@@ -35,6 +35,7 @@ import numpy as np
 
 from ..errors import UnverifiedModelError, UserError
 from ..estimators.efns import EFNSOptions, efns_fundamental_batch
+from ..estimators.kernels import available as kernels_available
 from ..estimators.kernels import set_num_threads
 from ..estimators.metric_ba import (
     MetricBAOptions,
@@ -165,16 +166,16 @@ class MapperOptions:
     write_projective: bool = False
     #: Write binary (True) or text (False) models.
     binary: bool = True
-    #: Seed of every random choice (the same database and options give the same model).
+    #: Seed of every random choice (the same database and options give the same model with
+    #: ``num_threads = 1``; see num_threads).
     seed: int = 0
     #: Threads (COLMAP's flag; ≤ 0: all cores): the projective BA's reduced camera system
-    #: (numba kernel, BLAS for its Cholesky above 1,000 unknowns) and pycolmap's bundle
-    #: adjustment (Ceres).  EFNS and the view-graph cleaning stay on one thread: a thread
-    #: per chunk (``efns.num_threads``; tried for the cleaning too) was no faster with 2
-    #: threads than with 1 on a 50-image survey (5.8 → 6.8 s; 5.0 → 4.9 s): their batched
-    #: numpy steps are too small to leave the GIL for long (docs/scale.md).
-    #: The model is the same up to rounding (threaded sums and factorizations add in another
-    #: order).
+    #: (numba kernel, BLAS for its Cholesky above 1,000 unknowns), EFNS's compiled route
+    #: (pairs on threads: 0.46 → 0.27 ms a pair with 2) and pycolmap's bundle adjustment
+    #: (Ceres).  The view-graph cleaning and EFNS's numpy route (``GPSFM_NO_NUMBA=1``) stay on
+    #: one thread: a thread per chunk was no faster with 2 (docs/scale.md).  With more than
+    #: one thread the model can differ between runs at rounding level (Ceres' threaded BA);
+    #: ``num_threads = 1`` repeats exactly.
     num_threads: int = -1
 
     def validate(self) -> None:
@@ -461,8 +462,10 @@ def _with_threads(options: MapperOptions) -> MapperOptions:
     for ≤ 0); numba's pool is set to it."""
     n = set_num_threads(options.num_threads)
     logger.debug("%d thread(s)", n)
+    efns = (dataclasses.replace(options.efns, num_threads=n) if kernels_available()
+            else options.efns)   # the numpy route's chunk threads were slower (docs/scale.md)
     return dataclasses.replace(
-        options, num_threads=n,
+        options, num_threads=n, efns=efns,
         metric_ba=dataclasses.replace(options.metric_ba, num_threads=n))
 
 
