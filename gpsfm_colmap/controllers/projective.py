@@ -21,6 +21,7 @@ import time
 from dataclasses import dataclass, field
 
 import numpy as np
+import scipy.ndimage
 
 from ..errors import UserError
 from ..estimators.admm import ADMMOptions, admm_rank6
@@ -400,16 +401,10 @@ def _triangulate_refine(P_n, registered, N, obs_view, obs_track, xy_n, n_tracks:
 def _per_view_median(values: np.ndarray, obs_view: np.ndarray, n_views: int) -> np.ndarray:
     """(n_views,) median of the finite ``values`` (n_obs,) of each view; NaN where none."""
     ok = np.isfinite(values)
-    v, x = obs_view[ok], values[ok]
-    order = np.lexsort((x, v))
-    v, x = v[order], x[order]
-    start = np.searchsorted(v, np.arange(n_views))
-    cnt = np.bincount(v, minlength=n_views)
+    has = np.bincount(obs_view[ok], minlength=n_views) > 0
     med = np.full(n_views, np.nan)
-    has = cnt > 0
-    lo = start + (cnt - 1) // 2
-    hi = start + cnt // 2
-    med[has] = 0.5 * (x[lo[has]] + x[hi[has]])
+    if has.any():
+        med[has] = scipy.ndimage.median(values[ok], obs_view[ok], np.flatnonzero(has))
     return med
 
 
@@ -442,8 +437,11 @@ def _repair_cameras(P_n, registered, resid_px, N, obs_view, obs_track, xy_n, n_t
                                obs_mask=good[obs_view])
     px_scale = 1.0 / np.sqrt(np.abs(N[:, 0, 0] * N[:, 1, 1]))
     repaired: dict[int, float] = {}
+    usable = np.flatnonzero(bad[obs_view] & ok[obs_track])      # the bad views' usable points
+    usable = usable[np.argsort(obs_view[usable], kind="stable")]
+    bounds = np.searchsorted(obs_view[usable], np.arange(n_views + 1))
     for v in np.flatnonzero(bad):
-        sel = np.flatnonzero((obs_view == v) & ok[obs_track])
+        sel = usable[bounds[v]:bounds[v + 1]]
         P, inl = projective_resection(X[obs_track[sel]], xy_n[sel], thr / px_scale[v],
                                       opt.resection)
         if P is None:
