@@ -578,7 +578,8 @@ def _image_panel(ax: Any, result: MapperResult, stage: VerificationStage
     height = [v.images[i].disagreement if i in v.images else 0.0 for i in order]
     ax.bar(x, height, color=colour, width=0.8, zorder=2)
     handles = [Patch(color="tab:blue", label="supported by its pairs"),
-               Patch(color="tab:orange", label="suspect (most of its matches contradict)"),
+               Patch(color="tab:orange", label="suspect (most of its matches contradict, "
+                                                     "or misfit)"),
                Patch(color="tab:red", label="failed (no verified triplet supports it)")]
     if repaired:
         first = [(k, stage.first.images[i].disagreement) for k, i in enumerate(order)
@@ -756,6 +757,10 @@ def _verification_html(result: MapperResult, k: int, m: ModelResult) -> list[str
                 line += (f" {len(v.failed_image_ids)} image(s) fail: "
                          + _e(", ".join(names.get(i, str(i)) for i in v.failed_image_ids))
                          + ".")
+            if v.misfit_image_ids:
+                line += (f" {len(v.misfit_image_ids)} image(s) are misfit (bent): "
+                         + _e(", ".join(names.get(i, str(i)) for i in v.misfit_image_ids))
+                         + ".")
             line += (" A model that fails is not written (unless --write_unverified 1), and "
                      "the mapper's exit status is 3.")
         out.append(f"<p>{line}</p>")
@@ -769,6 +774,9 @@ def _verification_html(result: MapperResult, k: int, m: ModelResult) -> list[str
                 check = v.images.get(i) if check is None else check
                 state = ("failed: no verified triplet supports it"
                          if i in stage.first.failed_image_ids else
+                         f"misfit: the model explains its pairs {check.misfit_ratio:.1f}× "
+                         "worse than their own F's (bent)"
+                         if i in stage.first.misfit_image_ids and check is not None else
                          "suspect: most of its matches contradict the model"
                          if i in stage.first.suspect_image_ids else "passed")
                 rows.append([_e(names.get(i, str(i))), str(i),

@@ -55,7 +55,10 @@ def test_true_model_passes(scene):
     assert v.passed
     assert v.model_agreement > 0.95
     assert not v.disagreeing_pairs
+    assert not v.misfit_image_ids
     assert len(v.images) == truth.num_reg_images()
+    # the true cameras explain each image's pairs as well as the pairs' own F's do
+    assert max(im.misfit_ratio for im in v.images.values()) < 1.2
 
 
 def test_misplaced_camera_fails_and_is_named(scene):
@@ -214,3 +217,80 @@ def test_strong_pair_that_disagrees_fails_the_model(scene):
     assert wrong.passed and not wrong.strong_disagreeing_pairs
     weak = check(np.c_[p0.matches[:20, 0], p0.matches[:20, 1] + n_b])
     assert weak.passed and len(weak.disagreeing_pairs) == 1
+
+
+def _rolled(rec, image_id, deg):
+    """``rec`` with ``image_id`` turned by ``deg`` about its optical axis."""
+    R, t = _pose(rec, image_id)
+    _set_pose(rec, image_id, _rot([0, 0, 1], deg) @ R, t)
+    return rec
+
+
+def test_bent_image_is_misfit(scene):
+    """An image turned by 2° keeps every pair within the epipolar threshold (no pair
+    disagrees, it is in verified triplets) but the model explains its pairs several times worse
+    than the pairs' own F's: misfit, a suspect, and the model does not pass.  At 1° it is
+    within the tolerance."""
+    _, truth, data = scene
+    bad = sorted(truth.reg_image_ids())[5]
+    names = {i: im.name for i, im in data.images.items()}
+    v = verify_model(_rolled(_copy(truth), bad, 2.0), data.pairs, data.keypoints)
+    assert not v.failed_image_ids and v.images[bad].disagreement == 0.0
+    assert v.misfit_image_ids == [bad]
+    assert v.images[bad].misfit_ratio > 2.5
+    assert not v.passed and v.model_supported
+    assert bad in v.suspect_image_ids
+    assert names[bad] in v.describe(names) and "bent" in v.describe(names)
+    assert verify_model(_rolled(_copy(truth), bad, 1.0), data.pairs, data.keypoints).passed
+
+
+def test_misfit_needs_the_pairs_own_F(scene):
+    """Without the pairs' F's there is nothing to compare with: no image is misfit."""
+    import dataclasses
+
+    _, truth, data = scene
+    bad = sorted(truth.reg_image_ids())[5]
+    pairs = [dataclasses.replace(p, F=None) for p in data.pairs]
+    v = verify_model(_rolled(_copy(truth), bad, 2.0), pairs, data.keypoints)
+    assert not v.misfit_image_ids
+    assert np.isnan(v.images[bad].misfit_ratio)
+
+
+def test_misfit_image_is_placed_again(scene, tmp_path):
+    db, truth, data = scene
+    rec = reconstruct(db)[0]
+    bad = sorted(rec.reg_image_ids())[5]
+    _rolled(rec, bad, 2.0)
+    copy = write_sanitized_copy(data, tmp_path / "database.db")
+    stage = verify_and_repair(rec, data.pairs, data, np.array(sorted(data.images)), copy,
+                              MetricBAOptions(), MapperOptions())
+    assert stage.first.misfit_image_ids == [bad] and not stage.first.failed_image_ids
+    # (its neighbours in strong pairs it bends are suspects too, and placed again with it)
+    assert bad in stage.replaced_image_ids
+    assert set(stage.replaced_image_ids) == set(stage.first.suspect_image_ids)
+    assert stage.passed
+    acc = compare_to_ground_truth(rec, truth)
+    assert acc["registered"] == 12
+    assert acc["rot_max_deg"] < 0.5
+
+
+def test_castle_with_repair_is_right_or_flagged():
+    """castle-P30 with the projective repair on and one thread (deterministic): the repair
+    bends three consecutive images (0020–0022, 2–16° off) that the verification's per-image
+    triplet and agreement tests pass at 96 %; the misfit test must catch them.  The mapper
+    either returns a model whose every image is within 2° of the truth, or flags it."""
+    from conftest import shared_path
+
+    db = shared_path("strecha", "castle-P30", "database.db")
+    gt = pycolmap.Reconstruction(str(shared_path("strecha", "castle-P30", "gt")))
+    before = sha256(db)
+    options = MapperOptions(num_threads=1)
+    options.projective.repair_max_error_px = 3.0
+    try:
+        models = reconstruct(db, options=options)
+    except UnverifiedModelError:
+        models = {}
+    assert sha256(db) == before
+    for rec in models.values():
+        acc = compare_to_ground_truth(rec, gt)
+        assert acc["rot_max_deg"] < 2.0, acc

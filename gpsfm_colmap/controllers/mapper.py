@@ -10,6 +10,7 @@ the stage sequence; each stage is one call, timed once, with a typed result)::
     -> per view-graph component:
        projective reconstruction (cover, ADMM, cameras, BA)      controllers.projective
        -> self-calibration (metric upgrade)                      estimators.self_calibration
+          (when inconsistent: of the largest consistent block)   processors.calibration_blocks
        -> upgrade choice (when self-calibration is unreliable)   choose_upgrade
           (-> once more from every triplet when none explains the images)
        -> metric refinement (pycolmap BA, track completion)      estimators.metric_ba
@@ -62,6 +63,11 @@ from ..io.database import (
 )
 from ..io.model_writer import colour_points, prepare_output_path, write_models
 from ..log import StageTimer, logger, progress, quiet_pycolmap
+from ..processors.calibration_blocks import (
+    CalibrationBlockOptions,
+    covisibility,
+    largest_consistent_block,
+)
 from ..processors.pair_filter import PairFilterOptions, filter_pairs
 from ..processors.verification import VerificationOptions, VerificationResult, verify_model
 from ..processors.view_graph_cleaning import (
@@ -99,6 +105,12 @@ class MapperOptions:
     projective: ProjectiveOptions = field(default_factory=lambda: ProjectiveOptions(
         loss_scale_px=(2.0, 0.5), ba=ProjectiveBAOptions(loss="cauchy")))
     self_calibration: SelfCalibrationOptions = field(default_factory=SelfCalibrationOptions)
+    #: When the whole projective frame has no consistent upgrade: upgrade its largest block of
+    #: co-visible views that has one, and place the other images by absolute pose in the
+    #: metric stage (processors.calibration_blocks).  castle-P30: 15 of 30 images, the model
+    #: right on the first attempt (no focal-length guess), 2.7× less time than the guesses and
+    #: the rebuild from every triplet.
+    calibration_blocks: CalibrationBlockOptions = field(default_factory=CalibrationBlockOptions)
     #: Ceres' relative function tolerance 1e-3: on the Strecha scenes the same rotations (to
     #: 1e-4 degrees) and focal lengths (to 1e-4 relative) as 1e-6, in a quarter of the
     #: iterations (the metric BA starts from cameras already refined on the core tracks).
@@ -197,6 +209,11 @@ class MapperOptions:
              "verify_max_epipolar_error must be positive"),
             (0 <= self.metric_ba.filter_min_tri_angle < 90,
              "filter_min_tri_angle must be in [0, 90) degrees"),
+            (self.calibration_blocks.block_size >= 4,
+             "calibration_blocks.block_size must be at least 4"),
+            (self.calibration_blocks.growth > 0, "calibration_blocks.growth must be positive"),
+            (0 < self.calibration_blocks.min_fraction <= 1,
+             "calibration_blocks.min_fraction must be in (0, 1]"),
         ]
         for ok, message in checks:
             if not ok:
@@ -664,7 +681,7 @@ def _attempt(problem: ComponentProblem, projective_options: ProjectiveOptions,
                        int(proj.registered.sum()))
         return None
     with timer("self-calibration"):
-        sc = self_calibration_stage(problem, proj, data, options)
+        sc, proj = self_calibration_stage(problem, proj, data, options)
     with timer("upgrade choice"):
         choice = choose_upgrade(problem, proj, sc, data, options)
     if not (choice.explains_core or last):
@@ -758,28 +775,81 @@ def projective_stage(problem: ComponentProblem, options: ProjectiveOptions):
 
 def self_calibration_stage(problem: ComponentProblem, proj, data: DatabaseData,
                            options: MapperOptions):
-    """The metric upgrade of the registered views (estimators.self_calibration)."""
+    """The metric upgrade of the registered views (estimators.self_calibration); when it is
+    inconsistent, that of their largest consistent block (processors.calibration_blocks).
+
+    Returns (SelfCalibrationResult, the projective result — with only the block's views
+    registered when a block is used; the others are placed by absolute pose later)."""
     reg = np.flatnonzero(proj.registered)
-    cam_ids = np.array([data.images[int(problem.image_ids[v])].camera_id for v in reg])
+    sc = self_calibrate_views(problem, proj, data, options, reg)
+    if sc.reliable or not options.calibration_blocks.enabled:
+        if not sc.reliable:
+            logger.warning("self-calibration is unreliable for this component; the metric "
+                           "bundle adjustment may not recover")
+        return sc, proj
+    co = problem.core_obs
+    C = covisibility(problem.obs_view[co], problem.core_index[problem.tracks.obs_track[co]],
+                     len(problem.image_ids))
+
+    def calibrate(views: np.ndarray):
+        with _QuietSelfCalibration():  # the blocks that fail say nothing new
+            return self_calibrate_views(problem, proj, data, options, views)
+
+    block, block_sc = largest_consistent_block(C, reg, calibrate, options.calibration_blocks)
+    if block is None or len(block) < max(options.min_model_size,
+                                         options.calibration_blocks.min_fraction * len(reg)):
+        logger.warning("self-calibration is unreliable for this component (and no block of "
+                       "%.0f %% of its images is consistent either: largest %d of %d); the "
+                       "metric bundle adjustment may not recover",
+                       100 * options.calibration_blocks.min_fraction,
+                       0 if block is None else len(block), len(reg))
+        return sc, proj
+    logger.info("self-calibration: the largest consistent block has %d of %d images (focal "
+                "length %s px); it is upgraded, the other %d images are placed by absolute "
+                "pose on its points", len(block), len(reg),
+                ", ".join(f"{f:.1f}" for f in block_sc.focal if np.isfinite(f)),
+                len(reg) - len(block))
+    registered = np.zeros_like(proj.registered)
+    registered[block] = True
+    unplaced = dict(proj.unplaced)
+    unplaced.update({int(v): "outside the largest block of images that self-calibrates "
+                     "consistently" for v in reg if not registered[v]})
+    return block_sc, dataclasses.replace(proj, registered=registered, unplaced=unplaced)
+
+
+class _QuietSelfCalibration:
+    """Self-calibration's warnings off (the block search tries many blocks that fail)."""
+
+    def __enter__(self):
+        self.level = logger.level
+        logger.setLevel(max(self.level, logging.ERROR) if self.level else logging.ERROR)
+
+    def __exit__(self, *exc):
+        logger.setLevel(self.level)
+
+
+def self_calibrate_views(problem: ComponentProblem, proj, data: DatabaseData,
+                         options: MapperOptions, views: np.ndarray):
+    """Self-calibration of the projective cameras of ``views`` (k,) sorted view indices, with
+    the core observations among them (for cheirality)."""
+    cam_ids = np.array([data.images[int(problem.image_ids[v])].camera_id for v in views])
     uniq_cams, cam_index = np.unique(cam_ids, return_inverse=True)
-    pps = np.stack([_principal_point(problem.cameras[v]) for v in reg])
+    pps = np.stack([_principal_point(problem.cameras[v]) for v in views])
     focal_prior = np.array([
         mean_focal_length(data.cameras[c]) if data.cameras[c].has_prior_focal_length and
         data.cameras[c].model_known else np.nan for c in uniq_cams
     ])
-    reg_pos = _registered_position(proj)
+    pos = np.full(len(problem.image_ids), -1)
+    pos[views] = np.arange(len(views))
     co = problem.core_obs
-    core_reg = proj.registered[problem.obs_view[co]]
-    sc = self_calibrate(
-        proj.P[reg], proj.X, principal_points=pps, image_sizes=problem.sizes[reg],
+    ov = problem.obs_view[co]
+    inside = pos[ov] >= 0
+    return self_calibrate(
+        proj.P[views], proj.X, principal_points=pps, image_sizes=problem.sizes[views],
         camera_index=cam_index, focal_prior=focal_prior, options=options.self_calibration,
-        obs_image_index=reg_pos[problem.obs_view[co]][core_reg],
-        obs_point_index=problem.core_index[problem.tracks.obs_track[co]][core_reg],
+        obs_image_index=pos[ov][inside],
+        obs_point_index=problem.core_index[problem.tracks.obs_track[co]][inside],
     )
-    if not sc.reliable:
-        logger.warning("self-calibration is unreliable for this component; the metric "
-                       "bundle adjustment may not recover")
-    return sc
 
 
 def choose_upgrade(problem: ComponentProblem, proj, sc, data: DatabaseData,
@@ -888,11 +958,12 @@ def verify_and_repair(rec, pairs: list, data: DatabaseData, image_ids: np.ndarra
                       options: MapperOptions) -> VerificationStage:
     """The model against its component's verified ``pairs`` (processors.verification).
 
-    Images that no verified triplet supports, or whose pairs mostly disagree, in a model
-    that is supported as a whole, are taken out and placed again by absolute pose on the
-    others' points (then one BA round); those that no verified triplet supports then are
-    removed.  A model that is not supported as a whole is left as it is: the caller does not
-    write it as a success.
+    Images that no verified triplet supports, whose pairs mostly disagree, or that the model
+    explains far worse than their pairs' own F's do (misfit: bent), in a model that is
+    supported as a whole, are taken out and placed again by absolute pose on the others'
+    points (then one BA round); those that no verified triplet supports then, or that are
+    still misfit, are removed.  A model that is not supported as a whole is left as it is:
+    the caller does not write it as a success.
     """
     t0 = time.perf_counter()
     names = {i: im.name for i, im in data.images.items()}
@@ -921,7 +992,10 @@ def verify_and_repair(rec, pairs: list, data: DatabaseData, image_ids: np.ndarra
     final = verify_model(rec, pairs, data.keypoints, options.verification)
     # A model the repair shows to be unsupported as a whole fails as it is: trimming it down to
     # the images that still agree would measure the majority against a shrunken model.
-    still = list(final.failed_image_ids) if final.model_supported else []
+    # Images still misfit after being placed again are bent with their neighbours: removed.
+    still = list(final.failed_image_ids) + [i for i in final.misfit_image_ids
+                                            if i not in final.failed_image_ids] \
+        if final.model_supported else []
     if still:
         deregister_images(rec, still)
         final = verify_model(rec, pairs, data.keypoints, options.verification)

@@ -31,6 +31,7 @@ has no majority to measure against) or when the verified images are fewer than
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -69,6 +70,20 @@ class VerificationOptions:
     #: on a strip with a wrong focal length), a wrong pair — repeated structure, a corrupted F —
     #: by tens to hundreds (55–380 px), and then it is the pair that is wrong, not the model.
     strong_pair_max_error_px: float = 20.0
+    #: An image is *misfit* when the model explains its agreeing pairs' matches this many
+    #: times worse than the pairs' own fundamental matrices do (match-weighted medians of the
+    #: pairs' median Sampson distances).  A short run of consecutive images bent together
+    #: keeps most of its pairs within the epipolar threshold — the bundle adjustment's filter
+    #: removed the observations across the bend — but misses them by several times the
+    #: noise: on castle-P30 three images 2–16° off fitted their pairs at 1.4–1.5 px where the
+    #: pairs' own F's fit at 0.2–0.4 px (4.2–7.5×); in right models (ours and COLMAP's
+    #: incremental mapper's on the four Strecha scenes and the 50- to 200-image surveys) no
+    #: image exceeded 1.4×.  Misfit images are
+    #: placed again by absolute pose, and removed when they are still misfit.
+    max_image_misfit_ratio: float = 2.5
+    #: ... and only when that median exceeds this (px): below it, the ratio of two tiny
+    #: numbers (noise-free synthetic data) is not evidence.
+    min_image_misfit_px: float = 0.5
 
 
 @dataclass
@@ -84,6 +99,8 @@ class PairCheck:
     epipolar_agreement: float
     #: Median Sampson distance of the matches to the model's geometry (px).
     median_error_px: float
+    #: Median Sampson distance of the matches to the pair's own F (px; NaN without an F).
+    median_error_own_F_px: float = float("nan")
 
     @property
     def twisted(self) -> bool:
@@ -102,6 +119,19 @@ class ImageCheck:
     disagreement: float
     #: The image's pairs that disagree, strongest first (at most 5).
     worst_pairs: list[PairCheck] = field(default_factory=list)
+    #: Match-weighted median, over the image's agreeing pairs, of the model's median Sampson
+    #: distance (px); NaN without an agreeing pair.
+    median_error_px: float = float("nan")
+    #: The same for the pairs' own fundamental matrices (px); NaN when none has an F.
+    median_error_own_F_px: float = float("nan")
+
+    @property
+    def misfit_ratio(self) -> float:
+        """How many times worse the model explains the image's agreeing pairs than their own
+        F's do (NaN when either is missing)."""
+        if not (self.median_error_own_F_px > 0):
+            return float("nan")
+        return self.median_error_px / self.median_error_own_F_px
 
 
 @dataclass
@@ -122,13 +152,16 @@ class VerificationResult:
     #: matches of the strongest pair of each of their images, whose matches the model misses
     #: by at most ``strong_pair_max_error_px`` (median): the signs of a bent model.
     strong_disagreeing_pairs: list[PairCheck] = field(default_factory=list)
+    #: Verified images the model explains ``max_image_misfit_ratio`` times worse than their
+    #: pairs' own F's do (a run of images bent together), worst first.
+    misfit_image_ids: list[int] = field(default_factory=list)
 
     @property
     def passed(self) -> bool:
-        """No image failed, no strong pair contradicts the model, and the model as a whole is
-        supported by its pairs."""
+        """No image failed or is misfit, no strong pair contradicts the model, and the model
+        as a whole is supported by its pairs."""
         return (not self.failed_image_ids and not self.strong_disagreeing_pairs
-                and self.model_supported)
+                and not self.misfit_image_ids and self.model_supported)
 
     @property
     def model_supported(self) -> bool:
@@ -141,12 +174,14 @@ class VerificationResult:
 
     @property
     def suspect_image_ids(self) -> list[int]:
-        """Failed images, the images of strong disagreeing pairs, and verified ones whose pairs
-        mostly disagree (most disagreeing first)."""
+        """Failed images, misfit images, the images of strong disagreeing pairs, and verified
+        ones whose pairs mostly disagree (most disagreeing first)."""
         strong = {i for c in self.strong_disagreeing_pairs for i in (c.image_id1, c.image_id2)}
-        extra = [i for i, im in self.images.items() if i not in self.failed_image_ids
+        first = self.failed_image_ids + [i for i in self.misfit_image_ids
+                                         if i not in self.failed_image_ids]
+        extra = [i for i, im in self.images.items() if i not in first
                  and (im.disagreement > self.options.max_image_disagreement or i in strong)]
-        return self.failed_image_ids + sorted(extra, key=lambda i: -self.images[i].disagreement)
+        return first + sorted(extra, key=lambda i: -self.images[i].disagreement)
 
     @property
     def disagreeing_pairs(self) -> list[PairCheck]:
@@ -165,6 +200,15 @@ class VerificationResult:
             more = len(self.failed_image_ids) - max_items
             parts.append(f"images no verified triplet supports: {shown}"
                          + (f" and {more} more" if more > 0 else ""))
+        if self.misfit_image_ids:
+            shown = ", ".join(
+                f"{names.get(i, i)} ({self.images[i].median_error_px:.1f} px against "
+                f"{self.images[i].median_error_own_F_px:.1f} px for its pairs' own F's)"
+                for i in self.misfit_image_ids[:max_items])
+            more = len(self.misfit_image_ids) - max_items
+            parts.append("images whose pairs it explains far worse than their own two-view "
+                         "geometries (bent): " + shown + (f" and {more} more" if more > 0
+                                                           else ""))
         strong = self.strong_disagreeing_pairs[:max_items]
         if strong:
             parts.append("pairs as strong as their images' best that contradict it (the model "
@@ -207,12 +251,10 @@ def pair_agreement(rec, pairs, keypoints: dict[int, np.ndarray], options: Verifi
     # Every match of every pair in one batch: rays, the pair's relative pose per match.
     n = np.array([len(p.matches) for p in use])
     pair_of = np.repeat(np.arange(len(use)), n)
-    r1 = np.concatenate([_camera_rays(rec, p.image_id1, keypoints[p.image_id1][p.matches[:, 0],
-                                                                               :2])
-                         for p in use])
-    r2 = np.concatenate([_camera_rays(rec, p.image_id2, keypoints[p.image_id2][p.matches[:, 1],
-                                                                               :2])
-                         for p in use])
+    x1 = [keypoints[p.image_id1][p.matches[:, 0], :2] for p in use]
+    x2 = [keypoints[p.image_id2][p.matches[:, 1], :2] for p in use]
+    r1 = np.concatenate([_camera_rays(rec, p.image_id1, x) for p, x in zip(use, x1)])
+    r2 = np.concatenate([_camera_rays(rec, p.image_id2, x) for p, x in zip(use, x2)])
     R = np.empty((len(use), 3, 3))
     t = np.empty((len(use), 3))
     for k, p in enumerate(use):
@@ -249,15 +291,37 @@ def pair_agreement(rec, pairs, keypoints: dict[int, np.ndarray], options: Verifi
     counts = np.bincount(pair_of, minlength=len(use)).astype(float)
     agree = np.bincount(pair_of, weights=ok, minlength=len(use)) / counts
     agree_epi = np.bincount(pair_of, weights=epi, minlength=len(use)) / counts
-    order = np.argsort(pair_of, kind="stable")
+    # pair_of is sorted (the matches are concatenated pair by pair): slices are the pairs.
     bounds = np.r_[0, np.cumsum(n)]
-    med = [float(np.nanmedian(err_px[order[bounds[k]:bounds[k + 1]]])) if n[k] else np.nan
-           for k in range(len(use))]
+    own = _own_F_errors(use, np.concatenate(x1), np.concatenate(x2), pair_of)
+    with np.errstate(all="ignore"), warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)   # all-NaN slices: NaN
+        med = [float(np.nanmedian(err_px[bounds[k]:bounds[k + 1]])) for k in range(len(use))]
+        med_own = [float(np.nanmedian(own[bounds[k]:bounds[k + 1]])) for k in range(len(use))]
     no_baseline = scale <= 1e-12 * max(float(np.max(scale)), 1.0)
     return [PairCheck(p.image_id1, p.image_id2, int(n[k]),
                       float(agree[k]) if not no_baseline[k] else 1.0,
-                      float(agree_epi[k]) if not no_baseline[k] else 1.0, med[k])
+                      float(agree_epi[k]) if not no_baseline[k] else 1.0, med[k], med_own[k])
             for k, p in enumerate(use)]
+
+
+def _own_F_errors(use, x1: np.ndarray, x2: np.ndarray, pair_of: np.ndarray) -> np.ndarray:
+    """(m,) Sampson distance (px) of every match ``x1`` ↔ ``x2`` (m, 2) to its pair's own F
+    (``x2ᵀ F x1 = 0``, COLMAP's convention); NaN for pairs without an F."""
+    F = np.full((len(use), 3, 3), np.nan)
+    for k, p in enumerate(use):
+        Fk = getattr(p, "F", None)
+        if Fk is not None:
+            F[k] = Fk
+    Fm = F[pair_of]
+    h1 = np.c_[x1, np.ones(len(x1))]
+    h2 = np.c_[x2, np.ones(len(x2))]
+    Fx1 = np.einsum("kij,kj->ki", Fm, h1)
+    Ftx2 = np.einsum("kji,kj->ki", Fm, h2)
+    num = np.einsum("ki,ki->k", h2, Fx1)
+    den = Fx1[:, 0] ** 2 + Fx1[:, 1] ** 2 + Ftx2[:, 0] ** 2 + Ftx2[:, 1] ** 2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return np.abs(num) / np.sqrt(den)
 
 
 def verify_model(rec, pairs, keypoints: dict[int, np.ndarray],
@@ -274,8 +338,12 @@ def verify_model(rec, pairs, keypoints: dict[int, np.ndarray],
         total = sum(c.num_matches for c in cs)
         bad = sorted((c for c in cs if c.agreement < options.min_pair_agreement),
                      key=lambda c: -c.num_matches)
+        good = [c for c in cs if c.agreement >= options.min_pair_agreement]
+        w = np.array([c.num_matches for c in good], np.float64)
         images[i] = ImageCheck(i, len(cs), total,
-                               sum(c.num_matches for c in bad) / max(total, 1), bad[:5])
+                               sum(c.num_matches for c in bad) / max(total, 1), bad[:5],
+                               _weighted_median([c.median_error_px for c in good], w),
+                               _weighted_median([c.median_error_own_F_px for c in good], w))
     agreeing = [c for c in checks if c.agreement >= options.min_pair_agreement]
     verified = verified_images([(c.image_id1, c.image_id2) for c in agreeing])
     if not verified and agreeing:  # no verified triplet at all: start from the strongest pair
@@ -295,8 +363,25 @@ def verify_model(rec, pairs, keypoints: dict[int, np.ndarray],
                      and c.num_matches >= options.strong_pair_fraction
                      * min(strongest[c.image_id1], strongest[c.image_id2])),
                     key=lambda c: -c.num_matches)
+    misfit = sorted((i for i in verified if i in images
+                     and images[i].median_error_px > options.min_image_misfit_px
+                     and images[i].misfit_ratio > options.max_image_misfit_ratio),
+                    key=lambda i: -images[i].misfit_ratio)
     return VerificationResult(checks, images, agreed / total if total else 0.0, failed,
-                              len(images), options, strong)
+                              len(images), options, strong, misfit)
+
+
+def _weighted_median(values: list[float], weights: np.ndarray) -> float:
+    """The median of ``values`` (k,) weighted by ``weights`` (k,), NaNs left out; NaN when
+    nothing is left."""
+    v = np.asarray(values, np.float64)
+    ok = np.isfinite(v)
+    if not ok.any():
+        return float("nan")
+    v, w = v[ok], np.asarray(weights, np.float64)[ok]
+    order = np.argsort(v)
+    cw = np.cumsum(w[order])
+    return float(v[order][np.searchsorted(cw, 0.5 * cw[-1])])
 
 
 def _grow(verified: set[int], by_image: dict[int, list[PairCheck]], min_agreement: float
