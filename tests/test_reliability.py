@@ -413,6 +413,47 @@ def test_sanitized_copy_is_readable_by_colmap(base, tmp_path):
         cdb.close()
 
 
+def test_sanitized_copy_leaves_descriptors_and_raw_matches_behind(base, tmp_path):
+    """The private copy is built from what the reader holds: a database with 128-byte
+    descriptors for every keypoint and raw matches for every pair gives a copy without either
+    (neither is read), with the user's rigs and frames, and far smaller than the user's file."""
+    from gpsfm_colmap.io.database import write_sanitized_copy
+
+    db = tmp_path / "db.db"
+    shutil.copyfile(base, db)
+    con = sqlite3.connect(db)
+    assert con.execute("SELECT COUNT(*) FROM descriptors").fetchone()[0] == 8
+    con.execute("UPDATE descriptors SET cols=128, data=zeroblob(20 * 128 * rows)")  # 20× SIFT
+    con.execute("DELETE FROM matches")
+    con.execute("INSERT INTO matches (pair_id, rows, cols, data) SELECT pair_id, rows, 2, "
+                "zeroblob(200 * length(data)) FROM two_view_geometries")
+    con.commit()
+    con.close()
+    sha = sha256(db)
+    data = read_database(db)
+    copy = write_sanitized_copy(data, tmp_path / "copy.db")
+    assert sha256(db) == sha
+    assert copy.stat().st_size < 0.1 * db.stat().st_size
+    con = sqlite3.connect(copy)
+    try:
+        assert con.execute("SELECT COUNT(*) FROM descriptors").fetchone() == (0,)
+        assert con.execute("SELECT COUNT(*) FROM matches").fetchone() == (0,)
+        src = sqlite3.connect(db)
+        for table in ("rigs", "frames", "frame_data", "cameras", "images"):
+            q = f"SELECT COUNT(*) FROM {table}"
+            assert con.execute(q).fetchone() == src.execute(q).fetchone(), table
+        src.close()
+    finally:
+        con.close()
+    cdb = pycolmap.Database.open(str(copy))
+    try:
+        cache = pycolmap.DatabaseCache.create(cdb, pycolmap.DatabaseCacheOptions())
+        assert cache.correspondence_graph.num_image_pairs() == len(data.pairs)
+        assert cdb.num_keypoints() == sum(len(x) for x in data.keypoints.values())
+    finally:
+        cdb.close()
+
+
 def test_inspect_reports_damage(base, tmp_path, capsys):
     db = variant(base, tmp_path / "db.db", "UPDATE cameras SET model=99",
                  "DELETE FROM keypoints WHERE image_id=4")

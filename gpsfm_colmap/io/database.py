@@ -674,61 +674,79 @@ def copy_database(src: str | os.PathLike, dst: str | os.PathLike) -> Path:
     return dst
 
 
-def write_sanitized_copy(data: DatabaseData, dst: str | os.PathLike) -> Path:
-    """Copy ``data.path`` to ``dst`` (a TEMPORARY path) keeping only what the reader accepted.
+#: Tables the private copy gets from what the reader holds, never from the user's file: their
+#: blobs are the bulk of a database (128 bytes of descriptor a keypoint, every pair's raw
+#: matches — about 1 GB at 1000 images of 8k SIFT features).
+_REBUILT_TABLES = ("keypoints", "descriptors", "matches", "two_view_geometries")
 
-    pycolmap (track completion in the metric stage) reads the database with COLMAP's C++ code,
-    which does not survive every kind of damaged content the reader skips.  The copy holds the
-    cameras as read (unknown models replaced), the images with a usable camera, keypoints as
-    read (damaged ones NaN, never matched), no raw matches or descriptors, and exactly the usable
-    verified pairs with their cleaned inlier matches (reverse-order pair ids put right).  Image
-    ids, names and keypoint counts are unchanged, so the copy fits the reconstruction.  The
-    user's file is only read (copied).
+
+def write_sanitized_copy(data: DatabaseData, dst: str | os.PathLike) -> Path:
+    """A new database at ``dst`` (a TEMPORARY path) holding only what the reader accepted.
+
+    pycolmap (track completion and absolute pose in the metric stage) reads the database with
+    COLMAP's C++ code, which does not survive every kind of damaged content the reader skips.
+    The copy has the user's schema (3.x or 4.x, created from its ``sqlite_master``) and the
+    rows of its small tables (cameras, images, rigs, frames, ...), with the cameras as read
+    (unknown models replaced) and only the images with a usable camera; its keypoints are the
+    reader's (damaged ones NaN, never matched), its verified pairs exactly the usable ones with
+    their cleaned inlier matches (reverse-order pair ids put right), and it has no descriptors
+    and no raw matches — nothing of those is read or copied.  Image ids, names and keypoint
+    counts are unchanged, so the copy fits the reconstruction.  The user's file is only read.
     """
     import pycolmap
 
-    dst = copy_database(data.path, dst)
-    con = sqlite3.connect(dst, isolation_level=None)
-    try:
-        tables = {r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type='table'")}
-        con.execute("BEGIN IMMEDIATE")
-        con.execute("CREATE TEMP TABLE keep_cameras (id INTEGER PRIMARY KEY)")
-        con.execute("CREATE TEMP TABLE keep_images (id INTEGER PRIMARY KEY)")
-        con.execute("CREATE TEMP TABLE keep_keypoints (id INTEGER PRIMARY KEY)")
-        con.executemany("INSERT INTO keep_cameras VALUES (?)", [(i,) for i in data.cameras])
-        con.executemany("INSERT INTO keep_images VALUES (?)", [(i,) for i in data.images])
-        con.executemany("INSERT INTO keep_keypoints VALUES (?)", [(i,) for i in data.keypoints])
-        con.execute("DELETE FROM cameras WHERE camera_id NOT IN (SELECT id FROM keep_cameras)")
-        for cam in data.cameras.values():
-            model_id = int(pycolmap.CameraModelId.__members__[cam.model].value)
-            con.execute(
-                "UPDATE cameras SET model=?, width=?, height=?, params=?, prior_focal_length=? "
-                "WHERE camera_id=?",
-                (model_id, cam.width, cam.height, np.asarray(cam.params, np.float64).tobytes(),
-                 int(cam.has_prior_focal_length), cam.camera_id))
-        con.execute("DELETE FROM images WHERE image_id NOT IN (SELECT id FROM keep_images)")
-        if "frame_data" in tables:
-            con.execute("DELETE FROM frame_data WHERE sensor_type=0 AND "
-                        "data_id NOT IN (SELECT id FROM keep_images)")
-        con.execute("DELETE FROM keypoints WHERE image_id NOT IN (SELECT id FROM keep_keypoints)")
-        for image_id, xy in data.keypoints.items():
-            con.execute("UPDATE keypoints SET rows=?, cols=2, data=? WHERE image_id=?",
-                        (int(xy.shape[0]), np.ascontiguousarray(xy, np.float32).tobytes(),
-                         image_id))
-        for table in ("matches", "descriptors"):
-            if table in tables:
-                con.execute(f"DELETE FROM {table}")
-        con.execute("DELETE FROM two_view_geometries")
-        con.executemany(
-            "INSERT INTO two_view_geometries (pair_id, rows, cols, data, config, F) "
-            "VALUES (?, ?, 2, ?, ?, ?)",
-            [(p.pair_id, p.num_inliers, np.ascontiguousarray(p.matches, np.uint32).tobytes(),
-              p.config, np.ascontiguousarray(p.F, np.float64).tobytes()) for p in data.pairs])
-        con.execute("COMMIT")
-    except BaseException:
-        if con.in_transaction:
-            con.execute("ROLLBACK")
-        raise
-    finally:
-        con.close()
+    dst = Path(dst)
+    with ReadOnlyDatabase(data.path) as src:
+        schema = src.conn.execute(
+            "SELECT type, name, sql FROM sqlite_master WHERE sql IS NOT NULL AND "
+            "name NOT LIKE 'sqlite_%' ORDER BY type != 'table'").fetchall()
+        tables = [name for kind, name, _ in schema if kind == "table"]
+        con = sqlite3.connect(dst, isolation_level=None)
+        try:
+            con.execute("BEGIN IMMEDIATE")
+            for _, _, sql in schema:
+                con.execute(sql)
+            for table in tables:
+                if table in _REBUILT_TABLES:
+                    continue
+                cur = src.conn.execute(f'SELECT * FROM "{table}"')
+                marks = ", ".join("?" * len(cur.description))
+                con.executemany(f'INSERT INTO "{table}" VALUES ({marks})', cur)
+            _sanitize(con, data, set(tables), pycolmap)
+            con.execute("COMMIT")
+        except BaseException:
+            if con.in_transaction:
+                con.execute("ROLLBACK")
+            raise
+        finally:
+            con.close()
     return dst
+
+
+def _sanitize(con: sqlite3.Connection, data: DatabaseData, tables: set[str], pycolmap) -> None:
+    """In the new copy: the cameras and images the reader kept, its keypoints and pairs."""
+    con.execute("CREATE TEMP TABLE keep_cameras (id INTEGER PRIMARY KEY)")
+    con.execute("CREATE TEMP TABLE keep_images (id INTEGER PRIMARY KEY)")
+    con.executemany("INSERT INTO keep_cameras VALUES (?)", [(i,) for i in data.cameras])
+    con.executemany("INSERT INTO keep_images VALUES (?)", [(i,) for i in data.images])
+    con.execute("DELETE FROM cameras WHERE camera_id NOT IN (SELECT id FROM keep_cameras)")
+    for cam in data.cameras.values():
+        model_id = int(pycolmap.CameraModelId.__members__[cam.model].value)
+        con.execute(
+            "UPDATE cameras SET model=?, width=?, height=?, params=?, prior_focal_length=? "
+            "WHERE camera_id=?",
+            (model_id, cam.width, cam.height, np.asarray(cam.params, np.float64).tobytes(),
+             int(cam.has_prior_focal_length), cam.camera_id))
+    con.execute("DELETE FROM images WHERE image_id NOT IN (SELECT id FROM keep_images)")
+    if "frame_data" in tables:
+        con.execute("DELETE FROM frame_data WHERE sensor_type=0 AND "
+                    "data_id NOT IN (SELECT id FROM keep_images)")
+    con.executemany(
+        "INSERT INTO keypoints (image_id, rows, cols, data) VALUES (?, ?, 2, ?)",
+        [(image_id, int(xy.shape[0]), np.ascontiguousarray(xy, np.float32).tobytes())
+         for image_id, xy in data.keypoints.items()])
+    con.executemany(
+        "INSERT INTO two_view_geometries (pair_id, rows, cols, data, config, F) "
+        "VALUES (?, ?, 2, ?, ?, ?)",
+        [(p.pair_id, p.num_inliers, np.ascontiguousarray(p.matches, np.uint32).tobytes(),
+          p.config, np.ascontiguousarray(p.F, np.float64).tobytes()) for p in data.pairs])
