@@ -801,8 +801,9 @@ def _verification_html(result: MapperResult, k: int, m: ModelResult) -> list[str
 
     up = m.upgrade
     if up is not None and len(up.candidates) > 1:
-        rows = [[str(j), _e(c.method), f"{c.explained} / {up.core_observations}",
-                 _pct(c.explained / max(up.core_observations, 1)),
+        rows = [[str(j), _e(c.method + (" (largest consistent block)" if c.block else "")),
+                 f"{c.explained} / {c.core_observations}",
+                 _pct(c.explained / max(c.core_observations, 1)),
                  "chosen" if j == up.chosen else ""]
                 for j, c in enumerate(up.candidates)]
         out.append(f"<p>Metric upgrade: {len(up.candidates)} candidates were tried (the "
@@ -998,6 +999,17 @@ def log_summary(result: MapperResult, write_unverified: bool = False) -> None:
             status = "not verified (--verify 0)"
         if m.rebuilt_because:
             status += f"; built again from every valid triplet ({m.rebuilt_because})"
+        up = m.upgrade
+        if up is not None and up.candidates and not m.self_calibration_consistent:
+            c = up.candidates[up.chosen]
+            if c.block:
+                status += (f"; metric upgrade from its largest consistently self-calibrating "
+                           f"block ({int(m.projective.registered.sum())} images; the others "
+                           "placed by absolute pose)")
+            elif c.method.startswith("fixed_focal"):
+                status += (f"; metric upgrade from a focal-length guess ({c.method[12:]}): "
+                           "self-calibration found no consistent upgrade, and the metric BA "
+                           "refined the guess")
         repaired = getattr(m.projective, "repaired", None)
         if repaired:
             status += (f"; {len(repaired)} projective camera(s) placed again by resection "

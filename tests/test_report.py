@@ -202,8 +202,8 @@ def test_repaired_images_and_upgrade_candidates(result, tmp_path):
     _set_pose(rec, bad_id, R, t)  # placed again by absolute pose: back where it belongs
     m.verification = VerificationStage(first, good, replaced_image_ids=[bad_id])
     m.upgrade = dataclasses.replace(
-        m.upgrade, candidates=[UpgradeCandidate("linear_adq", 40),
-                               UpgradeCandidate("focal_grid:1339px", 2300)],
+        m.upgrade, candidates=[UpgradeCandidate("linear_adq", 40, 2400),
+                               UpgradeCandidate("focal_grid:1339px", 2300, 2400)],
         chosen=1, core_observations=2400)
     m.self_calibration = dataclasses.replace(m.self_calibration, reliable=False)
     out = report.write_report(result, tmp_path / "rep")

@@ -242,6 +242,11 @@ class ModelResult:
     written: bool = True
 
     @property
+    def self_calibration_consistent(self) -> bool:
+        """The whole projective frame self-calibrated consistently (no candidate was needed)."""
+        return self.upgrade is None or len(self.upgrade.candidates) <= 1
+
+    @property
     def verified(self) -> bool:
         """Not checked (verification off) counts as verified: nothing contradicts it."""
         return self.verification is None or self.verification.passed
@@ -305,6 +310,9 @@ class ComponentProblem:
 class UpgradeCandidate:
     method: str
     explained: int  #: core observations within the filter threshold after a metric BA
+    core_observations: int = 0  #: core observations of its images
+    #: The upgrade of the largest consistently self-calibrating block (its images only).
+    block: bool = False
 
 
 @dataclass
@@ -318,14 +326,19 @@ class UpgradeChoice:
     chosen: int = 0
     core_observations: int = 0
     core_ba: dict | None = None  #: the metric BA on the core tracks of the chosen upgrade
+    #: When the chosen upgrade is a consistent block's: the projective result with only the
+    #: block's views registered, and the block's SelfCalibrationResult.
+    projective: Any = None
+    self_calibration: Any = None
 
     @property
     def explains_core(self) -> bool:
-        """More than half the core observations within the filter threshold: a wrong upgrade
-        explains a few per cent (entry-P10: ≤ 9 % against 61–89 %)."""
+        """More than half of its core observations within the filter threshold: a wrong
+        upgrade explains a few per cent (entry-P10: ≤ 9 % against 61–89 %)."""
         if not self.candidates:
             return True
-        return self.candidates[self.chosen].explained >= 0.5 * self.core_observations
+        c = self.candidates[self.chosen]
+        return c.explained >= 0.5 * c.core_observations
 
 
 @dataclass
@@ -681,9 +694,11 @@ def _attempt(problem: ComponentProblem, projective_options: ProjectiveOptions,
                        int(proj.registered.sum()))
         return None
     with timer("self-calibration"):
-        sc, proj = self_calibration_stage(problem, proj, data, options)
+        sc = self_calibration_stage(problem, proj, data, options)
     with timer("upgrade choice"):
         choice = choose_upgrade(problem, proj, sc, data, options)
+    if choice.projective is not None:  # the consistent block's upgrade: its views only
+        proj, sc = choice.projective, choice.self_calibration
     if not (choice.explains_core or last):
         logger.info("no metric upgrade explains half of the core observations (best %d of %d)",
                     choice.candidates[choice.chosen].explained, choice.core_observations)
@@ -775,18 +790,21 @@ def projective_stage(problem: ComponentProblem, options: ProjectiveOptions):
 
 def self_calibration_stage(problem: ComponentProblem, proj, data: DatabaseData,
                            options: MapperOptions):
-    """The metric upgrade of the registered views (estimators.self_calibration); when it is
-    inconsistent, that of their largest consistent block (processors.calibration_blocks).
+    """The metric upgrade of the registered views (estimators.self_calibration)."""
+    sc = self_calibrate_views(problem, proj, data, options, np.flatnonzero(proj.registered))
+    if not sc.reliable:
+        logger.warning("self-calibration is unreliable for this component; the metric "
+                       "bundle adjustment may not recover")
+    return sc
 
-    Returns (SelfCalibrationResult, the projective result — with only the block's views
-    registered when a block is used; the others are placed by absolute pose later)."""
+
+def consistent_block_stage(problem: ComponentProblem, proj, data: DatabaseData,
+                           options: MapperOptions):
+    """The self-calibration of the largest block of registered views that has a consistent
+    one (processors.calibration_blocks), with the projective result restricted to it (the
+    other views unplaced: the metric stage places them by absolute pose); None when no block
+    of ``calibration_blocks.min_fraction`` of the views is consistent."""
     reg = np.flatnonzero(proj.registered)
-    sc = self_calibrate_views(problem, proj, data, options, reg)
-    if sc.reliable or not options.calibration_blocks.enabled:
-        if not sc.reliable:
-            logger.warning("self-calibration is unreliable for this component; the metric "
-                           "bundle adjustment may not recover")
-        return sc, proj
     co = problem.core_obs
     C = covisibility(problem.obs_view[co], problem.core_index[problem.tracks.obs_track[co]],
                      len(problem.image_ids))
@@ -798,14 +816,12 @@ def self_calibration_stage(problem: ComponentProblem, proj, data: DatabaseData,
     block, block_sc = largest_consistent_block(C, reg, calibrate, options.calibration_blocks)
     if block is None or len(block) < max(options.min_model_size,
                                          options.calibration_blocks.min_fraction * len(reg)):
-        logger.warning("self-calibration is unreliable for this component (and no block of "
-                       "%.0f %% of its images is consistent either: largest %d of %d); the "
-                       "metric bundle adjustment may not recover",
-                       100 * options.calibration_blocks.min_fraction,
-                       0 if block is None else len(block), len(reg))
-        return sc, proj
+        logger.info("no block of %.0f %% of the images self-calibrates consistently (largest "
+                    "%d of %d)", 100 * options.calibration_blocks.min_fraction,
+                    0 if block is None else len(block), len(reg))
+        return None
     logger.info("self-calibration: the largest consistent block has %d of %d images (focal "
-                "length %s px); it is upgraded, the other %d images are placed by absolute "
+                "length %s px); upgraded alone, the other %d images to be placed by absolute "
                 "pose on its points", len(block), len(reg),
                 ", ".join(f"{f:.1f}" for f in block_sc.focal if np.isfinite(f)),
                 len(reg) - len(block))
@@ -854,39 +870,63 @@ def self_calibrate_views(problem: ComponentProblem, proj, data: DatabaseData,
 
 def choose_upgrade(problem: ComponentProblem, proj, sc, data: DatabaseData,
                    options: MapperOptions) -> UpgradeChoice:
-    """Self-calibration's upgrade, or — when it is unreliable — the candidate whose metric BA on
-    the core tracks explains the most core observations (the images decide)."""
+    """Self-calibration's upgrade; when it is unreliable, the first of these whose metric BA on
+    the core tracks explains half of its core observations (else the one that explains the
+    largest share; the images decide): self-calibration's own, the upgrade of the largest
+    consistently self-calibrating block (consistent_block_stage: its other images are placed
+    by absolute pose later), the other candidates (refined starts, then fixed focal
+    lengths)."""
     if options.core_tracks_per_image <= 0:
         return UpgradeChoice(sc.K, sc.R, sc.t)
-    reg = np.flatnonzero(proj.registered)
-    _, ov, ot, oxy = _registered_observations(problem, proj)
-    in_core = problem.core[ot]
     threshold = options.metric_ba.filter_max_reproj_error
-    upgrades = [sc] + sc.alternatives[:options.max_upgrade_candidates]
-    choice = UpgradeChoice(sc.K, sc.R, sc.t, core_observations=int(in_core.sum()))
-    best_rec = None
-    for k, cand in enumerate(upgrades):
-        rec = _build_metric(problem, proj, data, cand.K, cand.R, cand.t, threshold * 4,
+
+    def candidates():
+        yield sc, proj
+        if sc.reliable:
+            return
+        if options.calibration_blocks.enabled:
+            block = consistent_block_stage(problem, proj, data, options)
+            if block is not None:
+                yield block
+        for alternative in sc.alternatives[:options.max_upgrade_candidates]:
+            yield alternative, proj
+
+    choice = UpgradeChoice(sc.K, sc.R, sc.t)
+    best_rec, best_share = None, -1.0
+    for k, (cand, p) in enumerate(candidates()):
+        reg = np.flatnonzero(p.registered)
+        _, ov, ot, oxy = _registered_observations(problem, p)
+        in_core = problem.core[ot]
+        rec = _build_metric(problem, p, data, cand.K, cand.R, cand.t, threshold * 4,
                             in_core=in_core)
         pre = bundle_adjust(rec, options.metric_ba, refine_extra_params=False)
         K, R, t = metric_cameras(rec, problem.image_ids[reg])
         _, ok = triangulate_metric(K, R, t, problem.sizes[reg], ov, ot, oxy,
                                    problem.tracks.n_tracks, threshold, obs_mask=in_core)
-        choice.candidates.append(UpgradeCandidate(cand.method, int(ok.sum())))
-        if len(upgrades) > 1:
-            logger.info("upgrade candidate %d (%s): %d of %d core observations within %.0f px "
-                        "after a metric BA", k, cand.method, int(ok.sum()),
-                        choice.core_observations, threshold)
-        if best_rec is None or ok.sum() > choice.candidates[choice.chosen].explained:
+        c = UpgradeCandidate(cand.method, int(ok.sum()), int(in_core.sum()),
+                             block=p is not proj)
+        choice.candidates.append(c)
+        if not sc.reliable:
+            logger.info("upgrade candidate %d (%s%s): %d of %d core observations within %.0f "
+                        "px after a metric BA", k, cand.method,
+                        f", a block of {reg.size} images" if c.block else "", c.explained,
+                        c.core_observations, threshold)
+        share = c.explained / max(c.core_observations, 1)
+        if share > best_share:
             choice.chosen, choice.K, choice.R, choice.t, choice.core_ba = k, K, R, t, pre
-            best_rec = rec
+            choice.core_observations = c.core_observations
+            choice.projective = p if c.block else None
+            choice.self_calibration = cand if c.block else None
+            best_rec, best_share = rec, share
         if choice.explains_core:
             break
-    if len(upgrades) > 1:  # a doubtful start: converge on the core tracks first
+    if len(choice.candidates) > 1:  # a doubtful start: converge on the core tracks first
+        reg_ids = problem.image_ids[np.flatnonzero(
+            (choice.projective or proj).registered)]
         choice.core_ba = bundle_adjust(best_rec, dataclasses.replace(
             options.metric_ba, function_tolerance=1e-6, max_num_iterations=200),
             refine_extra_params=False)
-        choice.K, choice.R, choice.t = metric_cameras(best_rec, problem.image_ids[reg])
+        choice.K, choice.R, choice.t = metric_cameras(best_rec, reg_ids)
     return choice
 
 
