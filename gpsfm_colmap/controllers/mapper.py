@@ -105,11 +105,12 @@ class MapperOptions:
     projective: ProjectiveOptions = field(default_factory=lambda: ProjectiveOptions(
         loss_scale_px=(2.0, 0.5), ba=ProjectiveBAOptions(loss="cauchy")))
     self_calibration: SelfCalibrationOptions = field(default_factory=SelfCalibrationOptions)
-    #: When the whole projective frame has no consistent upgrade: upgrade its largest block of
-    #: co-visible views that has one, and place the other images by absolute pose in the
-    #: metric stage (processors.calibration_blocks).  castle-P30: 15 of 30 images, the model
-    #: right on the first attempt (no focal-length guess), 2.7× less time than the guesses and
-    #: the rebuild from every triplet.
+    #: When the whole projective frame has no consistent upgrade and its upgrade does not
+    #: explain the images: try the upgrade of its largest block of co-visible views that has
+    #: one, and place the other images by absolute pose in the metric stage
+    #: (processors.calibration_blocks).  castle-P30: 15 of 30 images, the model right on the
+    #: first attempt (no focal-length guess), in 37 s instead of 99 s for the guesses and the
+    #: rebuild from every triplet.
     calibration_blocks: CalibrationBlockOptions = field(default_factory=CalibrationBlockOptions)
     #: Ceres' relative function tolerance 1e-3: on the Strecha scenes the same rotations (to
     #: 1e-4 degrees) and focal lengths (to 1e-4 relative) as 1e-6, in a quarter of the
