@@ -55,6 +55,26 @@ def test_search_finds_the_consistent_part():
     assert len(calls) < 30                        # seeds cover the views; not one per view
 
 
+def test_search_stops_at_the_first_block_large_enough():
+    """Two consistent parts; with ``enough`` the search ends at the first grown block that
+    reaches it (the most co-visible seed's), without calibrating the rest."""
+    C = _path_graph(30)
+    C[:15, :15] *= 2.0                      # the first part is the more co-visible
+    parts = [set(range(15)), set(range(15, 30))]
+    calls = []
+
+    def calibrate(views):
+        calls.append(len(views))
+        return SimpleNamespace(reliable=any(set(views.tolist()) <= p for p in parts))
+
+    block, _ = largest_consistent_block(C, np.arange(30), calibrate, enough=10)
+    assert block.tolist() == list(range(15))
+    n_first = len(calls)
+    calls.clear()
+    block, _ = largest_consistent_block(C, np.arange(30), calibrate)
+    assert len(block) == 15 and len(calls) > n_first   # without: the second part is tried too
+
+
 def test_search_without_a_consistent_block():
     C = _path_graph(12)
     block, sc = largest_consistent_block(C, np.arange(12),

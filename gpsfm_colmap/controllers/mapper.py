@@ -814,9 +814,11 @@ def consistent_block_stage(problem: ComponentProblem, proj, data: DatabaseData,
         with _QuietSelfCalibration():  # the blocks that fail say nothing new
             return self_calibrate_views(problem, proj, data, options, views)
 
-    block, block_sc = largest_consistent_block(C, reg, calibrate, options.calibration_blocks)
-    if block is None or len(block) < max(options.min_model_size,
-                                         options.calibration_blocks.min_fraction * len(reg)):
+    enough = max(options.min_model_size,
+                 int(np.ceil(options.calibration_blocks.min_fraction * len(reg))))
+    block, block_sc = largest_consistent_block(C, reg, calibrate, options.calibration_blocks,
+                                               enough=enough)
+    if block is None or len(block) < enough:
         logger.info("no block of %.0f %% of the images self-calibrates consistently (largest "
                     "%d of %d)", 100 * options.calibration_blocks.min_fraction,
                     0 if block is None else len(block), len(reg))

@@ -19,8 +19,10 @@ The search: seed blocks of ``block_size`` views (a view and the views it shares 
 tracks with), seeds taken in order of co-visibility until every view is in a block (or
 ``max_seed_blocks`` were tried); each block
 that self-calibrates consistently grows by its most co-visible views, ``growth`` of its size at
-a time while it stays consistent, in halved steps after a step that is not.  The largest grown
-block wins.
+a time while it stays consistent, in halved steps after a step that is not.  The first grown
+block that is large enough to be used (``min_fraction`` of the views) ends the search: on the
+98-image survey, searching on for the largest cost 87 self-calibrations (63 s) for a block of
+60 views.  Otherwise the largest grown block wins.
 """
 
 from __future__ import annotations
@@ -75,9 +77,10 @@ def covisibility(obs_view: np.ndarray, obs_point: np.ndarray, n_views: int) -> n
 
 def largest_consistent_block(
     C: np.ndarray, views: np.ndarray, calibrate: Callable[[np.ndarray], Any],
-    options: CalibrationBlockOptions | None = None,
+    options: CalibrationBlockOptions | None = None, enough: int | None = None,
 ) -> tuple[np.ndarray | None, Any]:
-    """The largest set of ``views`` whose self-calibration is consistent.
+    """The largest set of ``views`` whose self-calibration is consistent (or the first grown
+    block of at least ``enough`` views: the search stops there).
 
     Args:
         C: (n, n) co-visibility of all views (:func:`covisibility`).
@@ -127,7 +130,7 @@ def largest_consistent_block(
         logger.debug("consistent block: %d views", len(block))
         if best is None or len(block) > len(best):
             best, best_sc = block, sc
-        if len(best) == len(views):
+        if len(best) == len(views) or (enough is not None and len(best) >= enough):
             break
     logger.info("self-calibration blocks: %d tried, the largest consistent one has %s of %d "
                 "views", n_tried, 0 if best is None else len(best), len(views))
