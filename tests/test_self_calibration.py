@@ -215,6 +215,12 @@ def test_inconsistent_projective_input_is_flagged():
                                SelfCalibrationOptions().fallback_focals, rtol=1e-6)
     for a in alt:
         assert a.K.shape == (10, 3, 3) and np.isfinite(a.R).all()
+    # with a real focal prior (EXIF) its own fixed-focal upgrade comes first
+    res = self_calibrate(P, homogeneous(Xw), None, sizes, cam, focal_prior=np.array([1234.0]))
+    assert not res.info["ok"]
+    fixed = [a for a in res.info["alternatives"] if a.info["method"].startswith("fixed_focal")]
+    assert len(fixed) == len(SelfCalibrationOptions().fallback_focals) + 1
+    np.testing.assert_allclose(fixed[0].focal[0], 1234.0, rtol=1e-6)
 
 
 def test_invalid_input():

@@ -85,7 +85,7 @@ class SelfCalibrationOptions:
     min_cheirality: float = 0.9
     #: When no consistent upgrade is found: also offer the unrefined upgrades for these fixed
     #: focal lengths (multiples of max(width, height), most plausible first; fields of view of
-    #: about 80° to 25°) as alternatives.
+    #: about 80° to 25°) as alternatives — after the one for a real focal prior, if any.
     fallback_focals: tuple[float, ...] = (1.2, 0.85, 1.7, 0.6, 2.4)
 
 
@@ -675,11 +675,14 @@ def _judge(info: dict, focal: np.ndarray, frac: float, reflected: bool, name: st
 
 
 def _alternatives(candidates: list[dict], theta: np.ndarray, upgrade, prob: _Problem, Pc, f0,
-                  f0_cam, inv_perm, opt: SelfCalibrationOptions) -> list[SelfCalibrationResult]:
+                  f0_cam, inv_perm, opt: SelfCalibrationOptions,
+                  log_prior: np.ndarray | None = None) -> list[SelfCalibrationResult]:
     """The other upgrades, best first, for the caller to rank on the images (e.g. by a metric
     bundle adjustment on a few tracks): the other refined candidates, then the unrefined
-    upgrades for ``fallback_focals``.  ``upgrade(θ)`` is :func:`_upgrade` of this problem;
-    ``inv_perm`` (n,) puts K, R, t back in the input order."""
+    upgrades for the reference camera's real focal prior (when it has one) and for
+    ``fallback_focals``.  ``upgrade(θ)`` is :func:`_upgrade` of this problem; ``inv_perm``
+    (n,) puts K, R, t back in the input order; ``log_prior`` (n_cam,) as in
+    :func:`_prenormalise`."""
     alternatives = []
     seen = [theta]
     for c in sorted(candidates, key=lambda c: c["cost"]):
@@ -697,7 +700,10 @@ def _alternatives(candidates: list[dict], theta: np.ndarray, upgrade, prob: _Pro
     # frame is poorly fixed by the images) pulls every refinement into one wrong minimum.
     # Unrefined upgrades for fixed focal lengths span the plausible range instead; the
     # caller's metric BA then refines the focal length from the images.
-    for g in opt.fallback_focals:
+    fixed = list(opt.fallback_focals)
+    if log_prior is not None and np.isfinite(log_prior[prob.cam[0]]):
+        fixed.insert(0, float(np.exp(log_prior[prob.cam[0]])))  # a real prior (EXIF) first
+    for g in fixed:
         p_g = _plane_given_focal(Pc, g)
         if p_g is None:
             continue
@@ -768,7 +774,7 @@ def self_calibrate(
     _judge(info, focal, frac, reflected, best["name"], ref, opt)
     if not info["ok"]:
         info["alternatives"] = _alternatives(candidates, theta, upgrade, prob, Pc, f0, f0_cam,
-                                             inv_perm, opt)
+                                             inv_perm, opt, log_prior)
     return SelfCalibrationResult(H=H, K=K[inv_perm], R=R[inv_perm], t=t[inv_perm], X=Xm,
                                  focal=focal, method=best["name"], reliable=info["ok"],
                                  alternatives=list(info.get("alternatives", [])), info=info)
