@@ -454,6 +454,31 @@ def test_sanitized_copy_leaves_descriptors_and_raw_matches_behind(base, tmp_path
         cdb.close()
 
 
+@pytest.mark.parametrize("extra", [
+    ["CREATE TABLE log (v UNIQUE)", "INSERT INTO log VALUES (1)",
+     "CREATE TRIGGER t AFTER INSERT ON cameras BEGIN INSERT INTO log VALUES (1); END"],
+    ["CREATE VIRTUAL TABLE f USING fts5(x)", "INSERT INTO f VALUES ('a')"],
+    ['CREATE TABLE "we""ird" (a, b GENERATED ALWAYS AS (a + 1))',
+     'INSERT INTO "we""ird" (a) VALUES (1)'],
+], ids=["trigger", "virtual table", "odd name, generated column"])
+def test_sanitized_copy_of_an_odd_schema(base, tmp_path, extra):
+    """Objects COLMAP never makes (a user's or another tool's) do not stop the private copy."""
+    from gpsfm_colmap.io.database import write_sanitized_copy
+
+    db = variant(base, tmp_path / "db.db", *extra)
+    sha = sha256(db)
+    data = read_database(db)
+    copy = write_sanitized_copy(data, tmp_path / "copy.db")
+    assert sha256(db) == sha
+    cdb = pycolmap.Database.open(str(copy))
+    try:
+        assert cdb.num_images() == 8
+        pair_ids, _ = cdb.read_two_view_geometries()
+        assert sorted(int(p) for p in pair_ids) == sorted(p.pair_id for p in data.pairs)
+    finally:
+        cdb.close()
+
+
 def test_inspect_reports_damage(base, tmp_path, capsys):
     db = variant(base, tmp_path / "db.db", "UPDATE cameras SET model=99",
                  "DELETE FROM keypoints WHERE image_id=4")

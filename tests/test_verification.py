@@ -287,10 +287,11 @@ def test_castle_with_repair_is_right_or_flagged():
     options = MapperOptions(num_threads=1)
     options.projective.repair_max_error_px = 3.0
     try:
-        models = reconstruct(db, options=options)
-    except UnverifiedModelError:
-        models = {}
+        models, flagged = reconstruct(db, options=options), False
+    except UnverifiedModelError as e:
+        models, flagged = e.models, True   # (the models that passed, if any)
     assert sha256(db) == before
+    assert flagged or models
     for rec in models.values():
         acc = compare_to_ground_truth(rec, gt)
         assert acc["rot_max_deg"] < 2.0, acc

@@ -30,6 +30,7 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Any
 
 import numpy as np
@@ -265,6 +266,8 @@ class VerificationStage:
     removed_image_ids: list[int] = field(default_factory=list)
     #: Other images the repair's BA round removed (bogus camera or too few observations).
     deregistered_image_ids: list[int] = field(default_factory=list)
+    #: Of removed_image_ids: those removed because they were still misfit (bent).
+    misfit_removed_image_ids: list[int] = field(default_factory=list)
     seconds: float = 0.0
 
     @property
@@ -737,6 +740,10 @@ def _unplaced(proj, metric: MetricRefinementResult, check: VerificationStage | N
     for i in (check.removed_image_ids if check else []):
         unplaced[int(i)] = ("its verified pairs contradict its placement, and absolute pose "
                             "could not place it consistently")
+    for i in (check.misfit_removed_image_ids if check else []):
+        unplaced[int(i)] = ("the model explains its verified pairs far worse than their own "
+                            "two-view geometries (bent), also after placing it again by "
+                            "absolute pose")
     return unplaced
 
 
@@ -812,7 +819,12 @@ def consistent_block_stage(problem: ComponentProblem, proj, data: DatabaseData,
 
     def calibrate(views: np.ndarray):
         with _QuietSelfCalibration():  # the blocks that fail say nothing new
-            return self_calibrate_views(problem, proj, data, options, views)
+            try:
+                return self_calibrate_views(problem, proj, data, options, views)
+            except (RuntimeError, ValueError, np.linalg.LinAlgError) as e:
+                # (e.g. nearly collinear views: no start value): an inconsistent block
+                logger.debug("block of %d views: self-calibration failed (%s)", len(views), e)
+                return SimpleNamespace(reliable=False)
 
     enough = max(options.min_model_size,
                  int(np.ceil(options.calibration_blocks.min_fraction * len(reg))))
@@ -887,7 +899,8 @@ def choose_upgrade(problem: ComponentProblem, proj, sc, data: DatabaseData,
         yield sc, proj
         if sc.reliable:
             return
-        if options.calibration_blocks.enabled:
+        # (the block's other images must be placed by absolute pose in the metric stage)
+        if options.calibration_blocks.enabled and options.register_images:
             block = consistent_block_stage(problem, proj, data, options)
             if block is not None:
                 yield block
@@ -1036,9 +1049,10 @@ def verify_and_repair(rec, pairs: list, data: DatabaseData, image_ids: np.ndarra
     # A model the repair shows to be unsupported as a whole fails as it is: trimming it down to
     # the images that still agree would measure the majority against a shrunken model.
     # Images still misfit after being placed again are bent with their neighbours: removed.
-    still = list(final.failed_image_ids) + [i for i in final.misfit_image_ids
-                                            if i not in final.failed_image_ids] \
-        if final.model_supported else []
+    # (One that became misfit only now had no second chance: it stays, and the model fails.)
+    bent = [i for i in final.misfit_image_ids if i in failed and i not in final.failed_image_ids]
+    still = list(final.failed_image_ids) + bent if final.model_supported else []
+    stage.misfit_removed_image_ids = bent if final.model_supported else []
     if still:
         deregister_images(rec, still)
         final = verify_model(rec, pairs, data.keypoints, options.verification)

@@ -685,42 +685,82 @@ def write_sanitized_copy(data: DatabaseData, dst: str | os.PathLike) -> Path:
 
     pycolmap (track completion and absolute pose in the metric stage) reads the database with
     COLMAP's C++ code, which does not survive every kind of damaged content the reader skips.
-    The copy has the user's schema (3.x or 4.x, created from its ``sqlite_master``) and the
-    rows of its small tables (cameras, images, rigs, frames, ...), with the cameras as read
-    (unknown models replaced) and only the images with a usable camera; its keypoints are the
-    reader's (damaged ones NaN, never matched), its verified pairs exactly the usable ones with
-    their cleaned inlier matches (reverse-order pair ids put right), and it has no descriptors
-    and no raw matches — nothing of those is read or copied.  Image ids, names and keypoint
-    counts are unchanged, so the copy fits the reconstruction.  The user's file is only read.
+    The copy has the user's tables and indices (3.x or 4.x schema, created from its
+    ``sqlite_master``; no triggers or views) and the rows of its small tables (cameras, images,
+    rigs, frames, ...), with the cameras as read (unknown models replaced) and only the images
+    with a usable camera; its keypoints are the reader's (damaged ones NaN, never matched), its
+    verified pairs exactly the usable ones with their cleaned inlier matches (reverse-order
+    pair ids put right), and it has no descriptors and no raw matches — nothing of those is
+    read or copied.  A schema this cannot rebuild (virtual tables, generated columns, ...)
+    falls back to a copy of the whole file, emptied the same way.  Image ids, names and
+    keypoint counts are unchanged, so the copy fits the reconstruction.  The user's file is
+    only read.
     """
     import pycolmap
 
     dst = Path(dst)
+    try:
+        _rebuild(data, dst, pycolmap)
+    except sqlite3.Error as e:
+        logger.debug("private database: rebuilding failed (%s); copying the whole file", e)
+        for p in (dst, _sidecar(dst, "-wal"), _sidecar(dst, "-shm"), _sidecar(dst, "-journal")):
+            p.unlink(missing_ok=True)
+        copy_database(data.path, dst)
+        _edit(dst, lambda con, tables: (
+            [con.execute(f"DELETE FROM {_q(t)}") for t in _REBUILT_TABLES if t in tables],
+            _sanitize(con, data, tables, pycolmap)))
+    return dst
+
+
+def _q(name: str) -> str:
+    """An SQL identifier, quoted."""
+    return '"' + name.replace('"', '""') + '"'
+
+
+def _edit(path: Path, change) -> None:
+    """``change(connection, table names)`` in one transaction on the database at ``path``."""
+    con = sqlite3.connect(path, isolation_level=None)
+    try:
+        tables = {r[0] for r in con.execute("SELECT name FROM sqlite_master WHERE type='table'")}
+        con.execute("BEGIN IMMEDIATE")
+        change(con, tables)
+        con.execute("COMMIT")
+    except BaseException:
+        if con.in_transaction:
+            con.execute("ROLLBACK")
+        raise
+    finally:
+        con.close()
+
+
+def _rebuild(data: DatabaseData, dst: Path, pycolmap) -> None:
+    """The new private database from the user's schema and small tables (see
+    :func:`write_sanitized_copy`)."""
     with ReadOnlyDatabase(data.path) as src:
         schema = src.conn.execute(
             "SELECT type, name, sql FROM sqlite_master WHERE sql IS NOT NULL AND "
-            "name NOT LIKE 'sqlite_%' ORDER BY type != 'table'").fetchall()
+            "name NOT LIKE 'sqlite_%' AND type IN ('table', 'index')").fetchall()
         tables = [name for kind, name, _ in schema if kind == "table"]
-        con = sqlite3.connect(dst, isolation_level=None)
-        try:
-            con.execute("BEGIN IMMEDIATE")
-            for _, _, sql in schema:
-                con.execute(sql)
+
+        def change(con, _):
+            for kind, _, sql in schema:
+                if kind == "table":
+                    con.execute(sql)
             for table in tables:
                 if table in _REBUILT_TABLES:
                     continue
-                cur = src.conn.execute(f'SELECT * FROM "{table}"')
+                cols = ", ".join(_q(r[1]) for r in src.conn.execute(
+                    f"PRAGMA table_xinfo({_q(table)})") if r[6] == 0)  # no generated ones
+                cur = src.conn.execute(f"SELECT {cols} FROM {_q(table)}")
                 marks = ", ".join("?" * len(cur.description))
-                con.executemany(f'INSERT INTO "{table}" VALUES ({marks})', cur)
+                con.executemany(f"INSERT INTO {_q(table)} ({cols}) VALUES ({marks})", cur)
+            for kind, _, sql in schema:
+                if kind == "index":
+                    con.execute(sql)
             _sanitize(con, data, set(tables), pycolmap)
-            con.execute("COMMIT")
-        except BaseException:
-            if con.in_transaction:
-                con.execute("ROLLBACK")
-            raise
-        finally:
-            con.close()
-    return dst
+
+        dst.unlink(missing_ok=True)
+        _edit(dst, change)
 
 
 def _sanitize(con: sqlite3.Connection, data: DatabaseData, tables: set[str], pycolmap) -> None:
