@@ -119,10 +119,10 @@ class ImageCheck:
     disagreement: float
     #: The image's pairs that disagree, strongest first (at most 5).
     worst_pairs: list[PairCheck] = field(default_factory=list)
-    #: Match-weighted median, over the image's agreeing pairs, of the model's median Sampson
-    #: distance (px); NaN without an agreeing pair.
+    #: Match-weighted median, over the image's agreeing pairs that have an F, of the model's
+    #: median Sampson distance (px); NaN without such a pair.
     median_error_px: float = float("nan")
-    #: The same for the pairs' own fundamental matrices (px); NaN when none has an F.
+    #: The same for those pairs' own fundamental matrices (px).
     median_error_own_F_px: float = float("nan")
 
     @property
@@ -338,7 +338,9 @@ def verify_model(rec, pairs, keypoints: dict[int, np.ndarray],
         total = sum(c.num_matches for c in cs)
         bad = sorted((c for c in cs if c.agreement < options.min_pair_agreement),
                      key=lambda c: -c.num_matches)
-        good = [c for c in cs if c.agreement >= options.min_pair_agreement]
+        # (both medians over the same pairs: the agreeing ones with an F and a finite error)
+        good = [c for c in cs if c.agreement >= options.min_pair_agreement
+                and np.isfinite(c.median_error_px) and np.isfinite(c.median_error_own_F_px)]
         w = np.array([c.num_matches for c in good], np.float64)
         images[i] = ImageCheck(i, len(cs), total,
                                sum(c.num_matches for c in bad) / max(total, 1), bad[:5],
