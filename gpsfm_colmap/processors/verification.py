@@ -275,6 +275,7 @@ def pair_agreement(rec, pairs, keypoints: dict[int, np.ndarray], options: Verifi
     f = np.array([0.5 * (focal[p.image_id1] + focal[p.image_id2]) for p in use])[pair_of]
     with np.errstate(divide="ignore", invalid="ignore"):
         err_px = np.abs(num) / np.sqrt(den) * f
+    del Em  # (m, 3, 3): freed before the pairs' own F's need as much (_own_F_errors)
     # Depths of the midpoint triangulation: d1 R r1 + t = d2 r2 (least squares in d1, d2).
     a = np.einsum("kij,kj->ki", R[pair_of], r1)
     b = r2
