@@ -382,10 +382,19 @@ def test_reverse_order_pair_is_put_right(base, tmp_path, capsys):
     assert models[0].num_reg_images() == 8
 
 
-def test_sanitized_copy_is_readable_by_colmap(base, tmp_path):
-    """COLMAP's C++ reader (CHECK failures on bad blob sizes) gets only what our reader kept."""
+def _sanitized(db: Path, dst: Path):
+    """(the reader's data, the private copy written from it); the user's file unchanged."""
     from gpsfm_colmap.io.database import write_sanitized_copy
 
+    sha = sha256(db)
+    data = read_database(db)
+    copy = write_sanitized_copy(data, dst)
+    assert sha256(db) == sha
+    return data, copy
+
+
+def test_sanitized_copy_is_readable_by_colmap(base, tmp_path):
+    """COLMAP's C++ reader (CHECK failures on bad blob sizes) gets only what our reader kept."""
     db = variant(base, tmp_path / "db.db",
                  ("UPDATE two_view_geometries SET F=? WHERE pair_id=?", (b"12345", pid_of(2, 3))),
                  ("UPDATE two_view_geometries SET data=? WHERE pair_id=?",
@@ -394,10 +403,7 @@ def test_sanitized_copy_is_readable_by_colmap(base, tmp_path):
                  "UPDATE cameras SET model=99",
                  ("INSERT INTO images (image_id, name, camera_id) VALUES (40, 'ghost.png', 42)"),
                  lambda c: _copy_pair(c, pid_of(4, 5), pid_of(5, 4), reverse=True))
-    sha = sha256(db)
-    data = read_database(db)
-    copy = write_sanitized_copy(data, tmp_path / "copy.db")
-    assert sha256(db) == sha
+    data, copy = _sanitized(db, tmp_path / "copy.db")
     cdb = pycolmap.Database.open(str(copy))
     try:
         assert {c.model.name for c in cdb.read_all_cameras()} == {"SIMPLE_RADIAL"}
@@ -417,8 +423,6 @@ def test_sanitized_copy_leaves_descriptors_and_raw_matches_behind(base, tmp_path
     """The private copy is built from what the reader holds: a database with 128-byte
     descriptors for every keypoint and raw matches for every pair gives a copy without either
     (neither is read), with the user's rigs and frames, and far smaller than the user's file."""
-    from gpsfm_colmap.io.database import write_sanitized_copy
-
     db = tmp_path / "db.db"
     shutil.copyfile(base, db)
     con = sqlite3.connect(db)
@@ -429,10 +433,7 @@ def test_sanitized_copy_leaves_descriptors_and_raw_matches_behind(base, tmp_path
                 "zeroblob(200 * length(data)) FROM two_view_geometries")
     con.commit()
     con.close()
-    sha = sha256(db)
-    data = read_database(db)
-    copy = write_sanitized_copy(data, tmp_path / "copy.db")
-    assert sha256(db) == sha
+    data, copy = _sanitized(db, tmp_path / "copy.db")
     assert copy.stat().st_size < 0.1 * db.stat().st_size
     con = sqlite3.connect(copy)
     try:
@@ -463,13 +464,8 @@ def test_sanitized_copy_leaves_descriptors_and_raw_matches_behind(base, tmp_path
 ], ids=["trigger", "virtual table", "odd name, generated column"])
 def test_sanitized_copy_of_an_odd_schema(base, tmp_path, extra):
     """Objects COLMAP never makes (a user's or another tool's) do not stop the private copy."""
-    from gpsfm_colmap.io.database import write_sanitized_copy
-
     db = variant(base, tmp_path / "db.db", *extra)
-    sha = sha256(db)
-    data = read_database(db)
-    copy = write_sanitized_copy(data, tmp_path / "copy.db")
-    assert sha256(db) == sha
+    data, copy = _sanitized(db, tmp_path / "copy.db")
     cdb = pycolmap.Database.open(str(copy))
     try:
         assert cdb.num_images() == 8

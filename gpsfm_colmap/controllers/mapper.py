@@ -853,7 +853,7 @@ class _QuietSelfCalibration:
 
     def __enter__(self):
         self.level = logger.level
-        logger.setLevel(max(self.level, logging.ERROR) if self.level else logging.ERROR)
+        logger.setLevel(max(self.level, logging.ERROR))
 
     def __exit__(self, *exc):
         logger.setLevel(self.level)
