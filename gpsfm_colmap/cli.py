@@ -195,7 +195,11 @@ _CLI_OPTIONS: list[tuple[str, str, str]] = [
     ("admm_max_iterations", "projective.admm.max_iterations", "most ADMM iterations"),
     ("refine_focal_length", "metric_ba.refine_focal_length", "metric BA refines focal lengths"),
     ("refine_principal_point", "metric_ba.refine_principal_point",
-     "metric BA refines principal points"),
+     "metric BA refines the principal points always (0: only where the images tell them, "
+     "below)"),
+    ("principal_point_min_images", "metric_ba.principal_point_min_images",
+     "free the principal points when every camera of a model has this many images, COLMAP's "
+     "default principal point, and the images tell it (a likelihood-ratio test; 0: never)"),
     ("refine_extra_params", "metric_ba.refine_extra_params",
      "metric BA refines the distortion parameters of the database's camera model"),
     ("filter_max_reproj_error", "metric_ba.filter_max_reproj_error",

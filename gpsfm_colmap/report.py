@@ -1010,6 +1010,15 @@ def log_summary(result: MapperResult, write_unverified: bool = False) -> None:
                 status += (f"; metric upgrade from a focal-length guess ({c.method[12:]}): "
                            "self-calibration found no consistent upgrade, and the metric BA "
                            "refined the guess")
+        pp = getattr(m, "principal_points", None)
+        if pp is not None and pp["free"]:
+            offsets = []
+            for cam in rec.cameras.values():
+                off = np.hypot(cam.principal_point_x - cam.width / 2.0,
+                               cam.principal_point_y - cam.height / 2.0)
+                offsets.append(f"{off:.1f}")
+            status += (f"; principal point(s) refined, {', '.join(offsets)} px from the image "
+                       "centre")
         repaired = getattr(m.projective, "repaired", None)
         if repaired:
             status += (f"; {len(repaired)} projective camera(s) placed again by resection "

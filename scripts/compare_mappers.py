@@ -8,6 +8,12 @@ read-write), in this one process, so the times are comparable; the ratio column 
 mapper's time over the incremental mapper's.  With ``--gt`` (a COLMAP model, text or binary, with
 the same image names): median and max relative rotation error over all image pairs (degrees),
 median and max camera-centre error after a similarity alignment, median focal error.
+
+Mappers (``--mappers``, comma-separated): ``gpsfm-colmap``, ``incremental``, ``global``, and
+for a like-with-like comparison of the principal point (ours frees it at the end where a
+camera is shared by enough images; COLMAP's mappers fix it by default):
+``gpsfm-colmap-fixed-pp`` (ours with it fixed, ``principal_point_min_images = 0``) and
+``incremental-pp`` (the incremental mapper with ``ba_refine_principal_point``).
 """
 
 from __future__ import annotations
@@ -25,7 +31,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 import pycolmap  # noqa: E402
 
-from gpsfm_colmap.controllers.mapper import reconstruct  # noqa: E402
+from gpsfm_colmap.controllers.mapper import MapperOptions, reconstruct  # noqa: E402
 from gpsfm_colmap.errors import UnverifiedModelError  # noqa: E402
 from gpsfm_colmap.evaluation import compare_to_ground_truth  # noqa: E402
 from gpsfm_colmap.io.database import copy_database, read_database  # noqa: E402
@@ -45,14 +51,21 @@ def run_one(name: str, db: Path, image_path: str, work: Path) -> tuple[float, di
         image_path = d / "images"
         image_path.mkdir()
     t0 = time.perf_counter()
-    if name == "gpsfm-colmap":
+    if name in ("gpsfm-colmap", "gpsfm-colmap-fixed-pp"):
+        options = MapperOptions()
+        if name == "gpsfm-colmap-fixed-pp":
+            options.metric_ba.principal_point_min_images = 0
         try:
-            models = reconstruct(db_copy, output_path=out)
+            models = reconstruct(db_copy, output_path=out, options=options)
         except UnverifiedModelError as e:  # the CLI's exit 3: no model written as a success
             print(f"gpsfm-colmap: {e}", file=sys.stderr)
             models = {}
     elif name == "incremental":
         models = pycolmap.incremental_mapping(db_copy, image_path, out)
+    elif name == "incremental-pp":
+        models = pycolmap.incremental_mapping(
+            db_copy, image_path, out,
+            options=pycolmap.IncrementalPipelineOptions(ba_refine_principal_point=True))
     elif name == "global":
         models = pycolmap.global_mapping(db_copy, image_path, out)
     else:

@@ -18,8 +18,15 @@ from ..log import logger
 
 def make_demo_database(path: Path, num_images: int = 24, seed: int = 0,
                        num_points: int = 1500, noise_px: float = 1.0,
-                       inlier_match_ratio: float = 0.9):
-    """Write a synthetic COLMAP database at ``path``; returns the true pycolmap.Reconstruction."""
+                       inlier_match_ratio: float = 0.9,
+                       principal_point_offset: tuple[float, float] = (0.0, 0.0)):
+    """Write a synthetic COLMAP database at ``path``; returns the true pycolmap.Reconstruction.
+
+    The database's camera is what COLMAP's feature extractor writes without a calibration
+    (focal 1.2 × the larger side, principal point at the centre, no distortion); the true
+    camera has focal 1280 px, distortion 0.01 and its principal point
+    ``principal_point_offset`` px from the centre of the 1024 × 768 image.
+    """
     import pycolmap
 
     pycolmap.set_random_seed(seed)
@@ -29,7 +36,8 @@ def make_demo_database(path: Path, num_images: int = 24, seed: int = 0,
     opt.num_frames_per_rig = num_images
     opt.num_points3D = num_points
     opt.camera_model_id = pycolmap.CameraModelId.SIMPLE_RADIAL
-    opt.camera_params = [1280.0, 512.0, 384.0, 0.01]
+    dx, dy = principal_point_offset
+    opt.camera_params = [1280.0, 512.0 + dx, 384.0 + dy, 0.01]
     opt.camera_has_prior_focal_length = False
     opt.inlier_match_ratio = inlier_match_ratio
     db = pycolmap.Database.open(str(path))

@@ -13,6 +13,7 @@ the stage sequence; each stage is one call, timed once, with a typed result)::
           (when inconsistent: of the largest consistent block)   processors.calibration_blocks
        -> upgrade choice (when self-calibration is unreliable)   choose_upgrade
           (-> once more from every triplet when none explains the images)
+       -> principal points: free when the core tracks tell them  principal_point_stage
        -> metric refinement (pycolmap BA, track completion)      estimators.metric_ba
        -> verification against the verified pairs                processors.verification
        -> final BA, plain least squares (the outliers are gone)  final_bundle_adjustment
@@ -43,8 +44,10 @@ from ..estimators.metric_ba import (
     MetricBAOptions,
     build_reconstruction,
     bundle_adjust,
+    check_principal_points,
     final_bundle_adjustment,
     metric_refinement,
+    principal_point_cameras,
 )
 from ..estimators.projective_ba import ProjectiveBAOptions
 from ..estimators.registration import (
@@ -76,7 +79,7 @@ from ..processors.view_graph_cleaning import (
     ViewGraphCleaningResult,
     clean_view_graph,
 )
-from ..scene.camera import mean_focal_length
+from ..scene.camera import mean_focal_length, principal_point
 from ..scene.tracks import TrackOptions, Tracks, build_tracks, longest_tracks_per_view
 from ..scene.view_graph import ViewGraph
 from .projective import ProjectiveOptions, projective_reconstruction
@@ -211,6 +214,8 @@ class MapperOptions:
              "verify_max_epipolar_error must be positive"),
             (0 <= self.metric_ba.filter_min_tri_angle < 90,
              "filter_min_tri_angle must be in [0, 90) degrees"),
+            (self.metric_ba.principal_point_min_images >= 0,
+             "principal_point_min_images must be 0 or more"),
             (self.calibration_blocks.block_size >= 4,
              "calibration_blocks.block_size must be at least 4"),
             (self.calibration_blocks.growth > 0, "calibration_blocks.growth must be positive"),
@@ -239,6 +244,8 @@ class ModelResult:
     #: Why the projective reconstruction was built again from every valid triplet (empty:
     #: the first, minimal cover gave this model); the summary names it.
     rebuilt_because: str = ""
+    #: The principal-point test (``metric_ba.check_principal_points``' info; None: not run).
+    principal_points: dict | None = None
     #: Written to / returned by ``reconstruct`` (False: it failed verification and
     #: ``write_unverified`` is off; its images are then in ``MapperResult.unplaced``).
     written: bool = True
@@ -330,6 +337,11 @@ class UpgradeChoice:
     chosen: int = 0
     core_observations: int = 0
     core_ba: dict | None = None  #: the metric BA on the core tracks of the chosen upgrade
+    #: The chosen upgrade's pycolmap.Reconstruction of the core tracks after ``core_ba``.
+    core_reconstruction: Any = None
+    #: camera_id -> (x, y): principal points the metric refinement starts from (None: the
+    #: database's).
+    principal_points: dict | None = None
     #: When the chosen upgrade is a consistent block's: the projective result with only the
     #: block's views registered, and the block's SelfCalibrationResult.
     projective: Any = None
@@ -707,6 +719,16 @@ def _attempt(problem: ComponentProblem, projective_options: ProjectiveOptions,
         logger.info("no metric upgrade explains half of the core observations (best %d of %d)",
                     choice.candidates[choice.chosen].explained, choice.core_observations)
         return None
+    with timer("principal-point test"):
+        pp_test = principal_point_stage(choice, data, options)
+    if pp_test is not None and pp_test["free"]:  # from the test's converged cameras
+        options = dataclasses.replace(options, metric_ba=dataclasses.replace(
+            options.metric_ba, refine_principal_point=True))
+        reg_ids = problem.image_ids[np.flatnonzero(proj.registered)]
+        choice.K, choice.R, choice.t = metric_cameras(pp_test.pop("reconstruction"), reg_ids)
+        choice.principal_points = pp_test["principal_point"]
+    elif pp_test is not None:
+        pp_test.pop("reconstruction")
     with timer("metric refinement"):
         try:
             metric = metric_refinement_stage(problem, proj, choice, data, options,
@@ -722,7 +744,7 @@ def _attempt(problem: ComponentProblem, projective_options: ProjectiveOptions,
             check = verify_and_repair(rec, graph.pairs, data, image_ids, database_copy,
                                       metric_refinement_options(options), options)
     return ModelResult(rec, image_ids, _unplaced(proj, metric, check, image_ids), proj, sc,
-                       metric, check, choice)
+                       metric, check, choice, principal_points=pp_test)
 
 
 def _unplaced(proj, metric: MetricRefinementResult, check: VerificationStage | None,
@@ -865,7 +887,7 @@ def self_calibrate_views(problem: ComponentProblem, proj, data: DatabaseData,
     the core observations among them (for cheirality)."""
     cam_ids = np.array([data.images[int(problem.image_ids[v])].camera_id for v in views])
     uniq_cams, cam_index = np.unique(cam_ids, return_inverse=True)
-    pps = np.stack([_principal_point(problem.cameras[v]) for v in views])
+    pps = np.stack([principal_point(problem.cameras[v]) for v in views])
     focal_prior = np.array([
         mean_focal_length(data.cameras[c]) if data.cameras[c].has_prior_focal_length and
         data.cameras[c].model_known else np.nan for c in uniq_cams
@@ -933,6 +955,7 @@ def choose_upgrade(problem: ComponentProblem, proj, sc, data: DatabaseData,
             choice.core_observations = c.core_observations
             choice.projective = p if c.block else None
             choice.self_calibration = cand if c.block else None
+            choice.core_reconstruction = rec
             best_rec, best_share = rec, share
         if choice.explains_core:
             break
@@ -944,6 +967,43 @@ def choose_upgrade(problem: ComponentProblem, proj, sc, data: DatabaseData,
             refine_extra_params=False)
         choice.K, choice.R, choice.t = metric_cameras(best_rec, reg_ids)
     return choice
+
+
+def principal_point_stage(choice: UpgradeChoice, data: DatabaseData,
+                          options: MapperOptions) -> dict | None:
+    """Whether the metric refinement frees the principal points: every camera of the model
+    shared by enough images, at COLMAP's default principal point, and the core tracks telling
+    it (estimators.metric_ba.check_principal_points); None when not tested."""
+    o = options.metric_ba
+    rec = choice.core_reconstruction
+    if o.refine_principal_point or rec is None or o.principal_point_min_images <= 0:
+        return None
+    cams = principal_point_cameras(rec, data.cameras, o.principal_point_min_images)
+    model_cams = {int(rec.image(i).camera_id) for i in rec.reg_image_ids()}
+    if not cams or set(cams) != model_cams:
+        # (pycolmap frees the principal points of all cameras or of none, and a camera with
+        # few images or a calibrated one must keep its own)
+        logger.info("principal points fixed: %d of the model's %d camera(s) have %d or more "
+                    "images and the default principal point", len(cams), len(model_cams),
+                    o.principal_point_min_images)
+        return None
+    info = check_principal_points(rec, cams, o)
+    if info is None:
+        return None
+    shifts = ", ".join(f"camera {c} {s:.1f} px" for c, s in info["shift_px"].items())
+    if info["free"]:
+        logger.info("principal points refined: the core tracks tell them (%s from the image "
+                    "centre; likelihood ratio %.3g > %.3g, %.2f s)", shifts, info["statistic"],
+                    info["threshold"], info["seconds"])
+    elif not info["within_limit"]:
+        logger.warning("principal points fixed at the image centres: free, one moved more "
+                       "than %.0f%% of its image (%s)", 100 * o.max_principal_point_shift,
+                       shifts)
+    else:
+        logger.info("principal points fixed at the image centres: the core tracks do not tell "
+                    "them (likelihood ratio %.3g ≤ %.3g; free: %s)", info["statistic"],
+                    info["threshold"], shifts)
+    return info
 
 
 def metric_refinement_options(options: MapperOptions) -> MetricBAOptions:
@@ -972,6 +1032,9 @@ def metric_refinement_stage(problem: ComponentProblem, proj, choice: UpgradeChoi
     db = str(database_copy) if database_copy else None
     rec = _build_metric(problem, proj, data, choice.K, choice.R, choice.t,
                         options.metric_ba.filter_max_reproj_error * 4)
+    for camera_id, (x, y) in (choice.principal_points or {}).items():
+        cam = rec.cameras[int(camera_id)]
+        cam.principal_point_x, cam.principal_point_y = float(x), float(y)
     info = metric_refinement(rec, metric_options, database_path=db)
     result = MetricRefinementResult(rec, info["rounds"], info["final"],
                                     list(info["deregistered_image_ids"]))
@@ -1104,17 +1167,6 @@ def _unverified_message(result: MapperResult, failed: list[ModelResult],
         parts.append(f"a model of {n} images failed verification and was {fate}: "
                      f"{m.verification.final.describe(names, max_items=3)}")
     return "; ".join(parts) + "."
-
-
-def _principal_point(cam) -> np.ndarray:
-    import pycolmap
-
-    if cam.model_known:
-        c = pycolmap.Camera(model=cam.model, width=cam.width, height=cam.height, params=cam.params)
-        idx = list(c.principal_point_idxs())
-        if idx:
-            return np.array([c.params[i] for i in idx], dtype=np.float64)
-    return np.array([cam.width / 2.0, cam.height / 2.0])
 
 
 def centre_spread(rec: Any) -> float:
