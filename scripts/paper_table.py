@@ -95,6 +95,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("files", nargs="+", type=Path, help="Olsson-format .mat files")
     ap.add_argument("--csv", type=Path, help="write dataset,images,points,reproj_px,seconds")
     ap.add_argument("--sigma", action="store_true", help="also print σ7/σ6 and stage times")
+    ap.add_argument("--cost", action="store_true",
+                    help="also print the projective BA's final cost (10 digits), e.g. to compare "
+                         "the compiled kernels with GPSFM_NO_NUMBA=1")
     ap.add_argument("--huber-px", type=float, nargs="+", default=None,
                     help="Huber threshold(s) of the projective BA in pixels (default: "
                          f"{ProjectiveOptions().loss_scale_px}); several run a continuation; "
@@ -113,6 +116,8 @@ def main(argv: list[str] | None = None) -> int:
                 "best_other_px,best_other_s,best_other")
         if args.sigma:
             head += ",sigma_ratio,admm_iterations,cover_s,admm_s,cameras_s,triangulation_s,ba_s"
+        if args.cost:
+            head += ",ba_final_cost,ba_iterations"
         options = ProjectiveOptions()
         if args.huber_px is not None:
             options.loss_scale_px = tuple(args.huber_px)
@@ -144,6 +149,8 @@ def main(argv: list[str] | None = None) -> int:
                 line += (f",{res.triplet_sigma_ratio.mean():.2e},{res.admm_iterations},"
                          + ",".join(f"{t.get(k, 0.0):.3f}" for k in
                                     ("cover", "admm", "cameras", "triangulation", "ba")))
+            if args.cost:
+                line += f",{res.ba_final_cost:.10g},{res.ba_iterations}"
             print(line, flush=True)
         if args.csv:
             with open(args.csv, "w", newline="") as fh:
