@@ -68,8 +68,13 @@ class MetricBAOptions:
     #: the Gaussian 1e-3 (13.8): on 30 synthetic scenes of 6 images with the principal point
     #: at the centre the statistic had median 1.4 (χ²: 1.39) but 90th percentile 6.5 (4.6)
     #: and maximum 14.0 — residuals after a robust BA have heavier tails.  A principal
-    #: point 14 px off gave 70–400, the Strecha scenes' (23 px) 343–1,270.
+    #: point 14 px off gave 70–400, the Strecha scenes' (23 px) 343–5,000.
     principal_point_significance: float = 1e-5
+    #: The test runs on at most this many of the core tracks' points (the longest tracks):
+    #: its statistic grows with the observations, and a few thousand points tell a principal
+    #: point 1 % off by two orders of magnitude above the threshold, at a fraction of the
+    #: cost of a survey's core (14k points at 98 images).
+    principal_point_test_points: int = 3000
     #: The principal points stay fixed when the test moves one farther than this fraction of
     #: the image's larger side (a lens shift or a crop beyond it is not estimated from the
     #: images; give it in the database).
@@ -491,7 +496,8 @@ def check_principal_points(rec: pycolmap.Reconstruction, camera_ids: Sequence[in
                           options: MetricBAOptions | None = None) -> dict | None:
     """Do the images tell the principal points of ``camera_ids``?  (``rec`` is not changed.)
 
-    Two converged BAs of a copy of ``rec`` on the same observations, distortion as
+    Two converged BAs of a copy of ``rec`` (its ``options.principal_point_test_points``
+    longest tracks) on the same observations, distortion as
     ``options.refine_extra_params`` says: every principal point fixed (cost C0 over m scalar
     residuals), then those of ``camera_ids`` free (every other camera's intrinsics held;
     cost C1).  They are free for the rest of the refinement
@@ -514,6 +520,10 @@ def check_principal_points(rec: pycolmap.Reconstruction, camera_ids: Sequence[in
         return None
     t0 = time.perf_counter()
     rec = pycolmap.Reconstruction(rec)
+    if rec.num_points3D() > o.principal_point_test_points > 0:
+        by_length = sorted(rec.points3D.items(), key=lambda kv: (-kv[1].track.length(), kv[0]))
+        for pid, _ in by_length[o.principal_point_test_points:]:
+            rec.delete_point3D(pid)
     # converged: the principal point moves slowly, and Ceres' 1e-3 would stop it half-way;
     # 1e-5 puts the statistic within ~0.1 of its limit on the Strecha core tracks (m ~ 1e4)
     converged = dataclasses.replace(o, function_tolerance=min(o.function_tolerance, 1e-5),
