@@ -396,3 +396,21 @@ def test_compiled_camera_blocks_match_numpy(monkeypatch):
         assert info_nb.iterations == info_np.iterations
         np.testing.assert_allclose(info_nb.final_cost, info_np.final_cost, rtol=1e-9)
         np.testing.assert_allclose(np.abs(np.sum(P_nb * P_np, axis=(1, 2))), 1.0, atol=1e-9)
+
+
+def test_a_first_compile_is_announced(tmp_path, monkeypatch, caplog):
+    """The first run after installing compiles the kernels (up to a minute): said, not silent;
+    a kernel in numba's cache is not announced."""
+    import logging
+
+    from gpsfm_colmap.estimators import kernels
+
+    monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path))
+    with caplog.at_level(logging.INFO, logger="gpsfm_colmap"):
+        kernels._announce_compile("_compile_no_such_kernel", "a kernel")
+    assert "compiling a kernel with numba" in caplog.text
+    caplog.clear()
+    (tmp_path / "kernels._compile_no_such_kernel.locals.f-1.py311.nbi").write_bytes(b"")
+    with caplog.at_level(logging.INFO, logger="gpsfm_colmap"):
+        kernels._announce_compile("_compile_no_such_kernel", "a kernel")
+    assert "compiling" not in caplog.text

@@ -60,6 +60,21 @@ def available() -> bool:
     return bool(_numba)
 
 
+def _announce_compile(stem: str, what: str) -> None:
+    """Say so when numba is about to compile ``what`` rather than load it from its on-disk
+    cache: the first run after installing spends up to a minute there, which a user would
+    otherwise take for a hang.  (A guess of numba's own cache locator — the package's
+    ``__pycache__`` or ``NUMBA_CACHE_DIR`` — used for this one log line only.)"""
+    from pathlib import Path
+
+    dirs = [Path(__file__).parent / "__pycache__"]
+    if os.environ.get("NUMBA_CACHE_DIR"):
+        dirs.append(Path(os.environ["NUMBA_CACHE_DIR"]))
+    if not any(any(d.rglob(f"kernels.{stem}.*.nbi")) for d in dirs if d.is_dir()):
+        logger.info("compiling %s with numba (once after installing, up to a minute; later "
+                    "runs load them from numba's cache)", what)
+
+
 def set_num_threads(n: int) -> int:
     """Threads of the compiled kernels: ``n`` > 0, or all cores for n ≤ 0; returns the count."""
     count = os.cpu_count() or 1
@@ -121,6 +136,7 @@ def camera_pair_blocks(Qt: np.ndarray, QhT: np.ndarray, XXt: np.ndarray, pair_a:
     if available():
         fn = _kernels.get("camera_pair_blocks")
         if fn is None:
+            _announce_compile("_compile_camera_pair_blocks", "the projective BA's kernel")
             fn = _kernels["camera_pair_blocks"] = _compile_camera_pair_blocks()
         out = np.empty((q, 12, 12))
         fn(np.ascontiguousarray(Qt), np.ascontiguousarray(QhT), np.ascontiguousarray(XXt),
@@ -982,6 +998,7 @@ def _compile_efns():
 def _efns_kernels():
     fns = _kernels.get("efns")
     if fns is None:
+        _announce_compile("_compile_efns", "the EFNS kernels")
         fns = _kernels["efns"] = _compile_efns()
     return fns
 
