@@ -63,13 +63,13 @@ def available() -> bool:
 def _announce_compile(stem: str, what: str) -> None:
     """Say so when numba is about to compile ``what`` rather than load it from its on-disk
     cache: the first run after installing spends up to a minute there, which a user would
-    otherwise take for a hang.  (A guess of numba's own cache locator — the package's
-    ``__pycache__`` or ``NUMBA_CACHE_DIR`` — used for this one log line only.)"""
+    otherwise take for a hang.  (A guess of numba's own cache locator — ``NUMBA_CACHE_DIR``,
+    else the package's ``__pycache__`` — used for this one log line only.)"""
     from pathlib import Path
 
-    dirs = [Path(__file__).parent / "__pycache__"]
-    if os.environ.get("NUMBA_CACHE_DIR"):
-        dirs.append(Path(os.environ["NUMBA_CACHE_DIR"]))
+    # (with NUMBA_CACHE_DIR set, numba caches there and only there)
+    user = os.environ.get("NUMBA_CACHE_DIR")
+    dirs = [Path(user)] if user else [Path(__file__).parent / "__pycache__"]
     if not any(any(d.rglob(f"kernels.{stem}.*.nbi")) for d in dirs if d.is_dir()):
         logger.info("compiling %s with numba (once after installing, up to a minute; later "
                     "runs load them from numba's cache)", what)
