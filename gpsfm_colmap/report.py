@@ -1013,7 +1013,7 @@ def log_summary(result: MapperResult, write_unverified: bool = False) -> None:
         pp = getattr(m, "principal_points", None)
         if pp is not None and pp["free"]:
             offsets = []
-            for cam in rec.cameras.values():
+            for cam in (rec.cameras[c] for c in pp["camera_params"] if c in rec.cameras):
                 off = np.hypot(cam.principal_point_x - cam.width / 2.0,
                                cam.principal_point_y - cam.height / 2.0)
                 offsets.append(f"{off:.1f}")

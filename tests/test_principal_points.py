@@ -3,6 +3,8 @@ tracks), kept at COLMAP's default where they do not, never moved from a calibrat
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pycolmap
 import pytest
@@ -80,9 +82,59 @@ def test_herz_jesus_principal_point_near_the_ground_truth():
     db = shared_path("strecha", "Herz-Jesus-P8", "database.db")
     gt = pycolmap.Reconstruction(str(db.parent / "gt"))
     m = _run(db)
-    assert m.principal_points["free"]
+    assert m.principal_points is not None and m.principal_points["free"]
     (g,) = {(c.principal_point_x, c.principal_point_y) for c in gt.cameras.values()}
     # the ground truth's lies 23 px from the centre (1536, 1024)
     assert np.linalg.norm(_pp(m.reconstruction) - g) < 6.0
     acc = compare_to_ground_truth(m.reconstruction, gt)
     assert acc["rot_median_deg"] < 0.06  # 0.094° with the principal point at the centre
+
+
+def _two_camera_model(tmp_path):
+    """A noise-free pycolmap scene of two cameras (rigs) with both principal points pushed
+    5 px off and camera 2's focal length 2 % off: a BA that frees them pulls them back."""
+    from conftest import make_synthetic_database
+
+    rec = make_synthetic_database(tmp_path / "s.db", num_images=6, num_points=300,
+                                  num_rigs=2, sensor_from_rig_translation_stddev=0.0,
+                                  sensor_from_rig_rotation_stddev=0.0)
+    truth = {c: np.array(cam.params) for c, cam in rec.cameras.items()}
+    for c, cam in rec.cameras.items():
+        cam.principal_point_x += 5.0
+        cam.principal_point_y -= 5.0
+        if c == 2:
+            cam.params = np.array(cam.params) * np.where(
+                np.isin(np.arange(len(cam.params)), cam.focal_length_idxs()), 1.02, 1.0)
+    return rec, truth
+
+
+def test_bundle_adjust_holds_what_it_is_told(tmp_path):
+    from gpsfm_colmap.estimators.metric_ba import MetricBAOptions, bundle_adjust
+
+    rec, truth = _two_camera_model(tmp_path)
+    assert sorted(rec.cameras) == [1, 2]
+    start = {c: np.array(cam.params) for c, cam in rec.cameras.items()}
+    o = MetricBAOptions(refine_principal_point=True, refine_extra_params=False, loss="trivial")
+    # a principal point of an untested camera must not move: pycolmap frees all or none
+    a = pycolmap.Reconstruction(rec)
+    bundle_adjust(a, dataclasses.replace(o, principal_point_camera_ids=(1,)))
+    for c in (1, 2):
+        np.testing.assert_array_equal(_pp_of(a, c), _pp_of_params(a, c, start[c]))
+    # camera 2 held entirely (its errors stay); camera 1's principal point free, pulled back
+    # from 7.1 px off to within half of that
+    b = pycolmap.Reconstruction(rec)
+    bundle_adjust(b, dataclasses.replace(o, principal_point_camera_ids=(1, 2)),
+                  constant_camera_ids=(2,))
+    np.testing.assert_array_equal(np.array(b.cameras[2].params), start[2])
+    before = np.linalg.norm(_pp_of_params(b, 1, start[1]) - _pp_of_params(b, 1, truth[1]))
+    after = np.linalg.norm(_pp_of(b, 1) - _pp_of_params(b, 1, truth[1]))
+    assert after < 0.5 * before
+
+
+def _pp_of(rec, c):
+    cam = rec.cameras[c]
+    return np.array([cam.principal_point_x, cam.principal_point_y])
+
+
+def _pp_of_params(rec, c, params):
+    return np.asarray(params)[list(rec.cameras[c].principal_point_idxs())]

@@ -216,6 +216,10 @@ class MapperOptions:
              "filter_min_tri_angle must be in [0, 90) degrees"),
             (self.metric_ba.principal_point_min_images >= 0,
              "principal_point_min_images must be 0 or more"),
+            (0 < self.metric_ba.principal_point_significance < 1,
+             "metric_ba.principal_point_significance must be in (0, 1)"),
+            (self.metric_ba.max_principal_point_shift > 0,
+             "metric_ba.max_principal_point_shift must be positive"),
             (self.calibration_blocks.block_size >= 4,
              "calibration_blocks.block_size must be at least 4"),
             (self.calibration_blocks.growth > 0, "calibration_blocks.growth must be positive"),
@@ -339,9 +343,10 @@ class UpgradeChoice:
     core_ba: dict | None = None  #: the metric BA on the core tracks of the chosen upgrade
     #: The chosen upgrade's pycolmap.Reconstruction of the core tracks after ``core_ba``.
     core_reconstruction: Any = None
-    #: camera_id -> (x, y): principal points the metric refinement starts from (None: the
-    #: database's).
-    principal_points: dict | None = None
+    #: camera_id -> (p,) parameters the metric refinement starts from (the principal-point
+    #: test's: focal length, principal point and distortion fitted together; None: the
+    #: database's principal point, the chosen focal length, no distortion).
+    camera_params: dict | None = None
     #: When the chosen upgrade is a consistent block's: the projective result with only the
     #: block's views registered, and the block's SelfCalibrationResult.
     projective: Any = None
@@ -684,7 +689,11 @@ def reconstruct_component(
     if best is None:
         return None
     with timer("final BA"):
-        final_bundle_adjustment(best.reconstruction, options.metric_ba)
+        free = best.principal_points is not None and best.principal_points["free"]
+        final_bundle_adjustment(best.reconstruction, dataclasses.replace(
+            options.metric_ba, refine_principal_point=free,
+            principal_point_camera_ids=tuple(sorted(best.principal_points["camera_params"]))
+            if free else None))
     if best.reconstruction.num_reg_images() < options.min_model_size:
         return None
     return best
@@ -721,12 +730,14 @@ def _attempt(problem: ComponentProblem, projective_options: ProjectiveOptions,
         return None
     with timer("principal-point test"):
         pp_test = principal_point_stage(choice, data, options)
+    choice.core_reconstruction = None  # (a whole reconstruction: not kept to the end)
     if pp_test is not None and pp_test["free"]:  # from the test's converged cameras
         options = dataclasses.replace(options, metric_ba=dataclasses.replace(
-            options.metric_ba, refine_principal_point=True))
+            options.metric_ba, refine_principal_point=True,
+            principal_point_camera_ids=tuple(sorted(pp_test["camera_params"]))))
         reg_ids = problem.image_ids[np.flatnonzero(proj.registered)]
         choice.K, choice.R, choice.t = metric_cameras(pp_test.pop("reconstruction"), reg_ids)
-        choice.principal_points = pp_test["principal_point"]
+        choice.camera_params = pp_test["camera_params"]
     elif pp_test is not None:
         pp_test.pop("reconstruction")
     with timer("metric refinement"):
@@ -1032,9 +1043,8 @@ def metric_refinement_stage(problem: ComponentProblem, proj, choice: UpgradeChoi
     db = str(database_copy) if database_copy else None
     rec = _build_metric(problem, proj, data, choice.K, choice.R, choice.t,
                         options.metric_ba.filter_max_reproj_error * 4)
-    for camera_id, (x, y) in (choice.principal_points or {}).items():
-        cam = rec.cameras[int(camera_id)]
-        cam.principal_point_x, cam.principal_point_y = float(x), float(y)
+    for camera_id, params in (choice.camera_params or {}).items():
+        rec.cameras[int(camera_id)].params = params
     info = metric_refinement(rec, metric_options, database_path=db)
     result = MetricRefinementResult(rec, info["rounds"], info["final"],
                                     list(info["deregistered_image_ids"]))

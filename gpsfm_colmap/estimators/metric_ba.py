@@ -63,14 +63,19 @@ class MetricBAOptions:
     #: truth's lies 23 px (0.6 %) from the centre, and a principal point fixed there turns
     #: every pose by as much (docs/results.md).
     principal_point_min_images: int = 3
+    #: With ``refine_principal_point``: the cameras whose principal points may move (None:
+    #: all).  A BA with a registered image of another camera holds every principal point
+    #: (pycolmap frees all or none): an image placed later by absolute pose must not move a
+    #: principal point its camera was never tested for.
+    principal_point_camera_ids: tuple[int, ...] | None = None
     #: Significance level of the test that frees the principal points (a likelihood ratio
     #: against χ² with 2 degrees of freedom per camera; 1e-5: 23.0 for one camera).  Below
     #: the Gaussian 1e-3 (13.8): on 30 synthetic scenes of 6 images with the principal point
     #: at the centre the statistic had median 1.4 (χ²: 1.39) but 90th percentile 6.5 (4.6)
     #: and maximum 14.0 — residuals after a robust BA have heavier tails.  A principal
-    #: point 14 px off gave 70–400, the Strecha scenes' (23 px) 343–5,000.
+    #: point 14 px off gave 70–400, the Strecha scenes' (23 px) 193–1,270.
     principal_point_significance: float = 1e-5
-    #: The test runs on at most this many of the core tracks' points (the longest tracks):
+    #: The test runs on about this many of the core tracks' points (each image's longest):
     #: its statistic grows with the observations, and a few thousand points tell a principal
     #: point 1 % off by two orders of magnitude above the threshold, at a fraction of the
     #: cost of a survey's core (14k points at 98 images).
@@ -343,7 +348,11 @@ def bundle_adjust(rec: pycolmap.Reconstruction, options: MetricBAOptions | None 
     o = options or MetricBAOptions()
     bo = pycolmap.BundleAdjustmentOptions()
     bo.refine_focal_length = o.refine_focal_length
-    bo.refine_principal_point = o.refine_principal_point
+    refine_pp = o.refine_principal_point
+    if refine_pp and o.principal_point_camera_ids is not None:
+        refine_pp = {int(rec.image(i).camera_id) for i in rec.reg_image_ids()} <= set(
+            o.principal_point_camera_ids)
+    bo.refine_principal_point = refine_pp
     bo.refine_extra_params = o.refine_extra_params if refine_extra_params is None else \
         refine_extra_params
     bo.print_summary = o.print_summary
@@ -492,12 +501,26 @@ def principal_point_cameras(rec: pycolmap.Reconstruction, database_cameras: Mapp
     return out
 
 
+def _outside_longest_per_image(rec: pycolmap.Reconstruction, budget: int) -> list[int]:
+    """Point ids outside the union of every registered image's ``budget / images`` longest
+    tracks (at least 10 each): a subset that still holds every image's pose."""
+    ids = list(rec.reg_image_ids())
+    per_image = max(10, budget // max(len(ids), 1))
+    length = {pid: p.track.length() for pid, p in rec.points3D.items()}
+    keep: set[int] = set()
+    for image_id in ids:
+        mine = [p.point3D_id for p in rec.image(image_id).points2D if p.has_point3D()]
+        mine.sort(key=lambda pid: (-length[pid], pid))
+        keep.update(mine[:per_image])
+    return [pid for pid in length if pid not in keep]
+
+
 def check_principal_points(rec: pycolmap.Reconstruction, camera_ids: Sequence[int],
                           options: MetricBAOptions | None = None) -> dict | None:
     """Do the images tell the principal points of ``camera_ids``?  (``rec`` is not changed.)
 
-    Two converged BAs of a copy of ``rec`` (its ``options.principal_point_test_points``
-    longest tracks) on the same observations, distortion as
+    Two converged BAs of a copy of ``rec`` (about ``options.principal_point_test_points`` of
+    its points: each image's longest tracks) on the same observations, distortion as
     ``options.refine_extra_params`` says: every principal point fixed (cost C0 over m scalar
     residuals), then those of ``camera_ids`` free (every other camera's intrinsics held;
     cost C1).  They are free for the rest of the refinement
@@ -509,8 +532,9 @@ def check_principal_points(rec: pycolmap.Reconstruction, camera_ids: Sequence[in
 
     Returns None when there is nothing to test, else ``{"free", "significant",
     "within_limit", "statistic", "threshold", "shift_px" {camera_id: px}, "principal_point"
-    {camera_id: (x, y)}, "initial_cost", "final_cost" (C0, C1), "seconds", "reconstruction"``
-    (the copy after the second BA: a start for the refinement)``}``.
+    {camera_id: (x, y)}, "camera_params" {camera_id: (p,) all its parameters},
+    "initial_cost", "final_cost" (C0, C1), "seconds", "reconstruction"`` (the copy after the
+    second BA: a start for the refinement)``}``.
     """
     from scipy.stats import chi2
 
@@ -521,14 +545,15 @@ def check_principal_points(rec: pycolmap.Reconstruction, camera_ids: Sequence[in
     t0 = time.perf_counter()
     rec = pycolmap.Reconstruction(rec)
     if rec.num_points3D() > o.principal_point_test_points > 0:
-        by_length = sorted(rec.points3D.items(), key=lambda kv: (-kv[1].track.length(), kv[0]))
-        for pid, _ in by_length[o.principal_point_test_points:]:
+        for pid in _outside_longest_per_image(rec, o.principal_point_test_points):
             rec.delete_point3D(pid)
     # converged: the principal point moves slowly, and Ceres' 1e-3 would stop it half-way;
     # 1e-5 puts the statistic within ~0.1 of its limit on the Strecha core tracks (m ~ 1e4)
     converged = dataclasses.replace(o, function_tolerance=min(o.function_tolerance, 1e-5),
-                                    max_num_iterations=max(o.max_num_iterations, 200))
-    bundle_adjust(rec, converged)
+                                    max_num_iterations=max(o.max_num_iterations, 200),
+                                    refine_principal_point=False,
+                                    principal_point_camera_ids=None)
+    fixed = bundle_adjust(rec, converged)
 
     def pp(c: int) -> np.ndarray:
         cam = rec.cameras[c]
@@ -543,14 +568,16 @@ def check_principal_points(rec: pycolmap.Reconstruction, camera_ids: Sequence[in
     statistic = float(m * (c0 - c1) / c0) if c0 > 0 else 0.0
     threshold = float(chi2.isf(o.principal_point_significance, 2 * len(camera_ids)))
     shift = {c: float(np.linalg.norm(pp(c) - pp0[c])) for c in camera_ids}
-    within = bool(free["usable"]) and all(
+    within = bool(fixed["usable"] and free["usable"]) and all(
         np.isfinite(s) and s <= o.max_principal_point_shift *
         max(rec.cameras[c].width, rec.cameras[c].height) for c, s in shift.items())
     significant = statistic > threshold
     return dict(free=within and significant, significant=significant, within_limit=within,
                 statistic=statistic, threshold=threshold, shift_px=shift,
-                principal_point={c: tuple(pp(c)) for c in camera_ids}, initial_cost=c0,
-                final_cost=c1, seconds=time.perf_counter() - t0, reconstruction=rec)
+                principal_point={c: tuple(pp(c)) for c in camera_ids},
+                camera_params={c: np.array(rec.cameras[c].params) for c in camera_ids},
+                initial_cost=c0, final_cost=c1, seconds=time.perf_counter() - t0,
+                reconstruction=rec)
 
 
 def metric_refinement(rec: pycolmap.Reconstruction, options: MetricBAOptions | None = None,
