@@ -31,6 +31,17 @@ def sha256(path: Path) -> str:
     return hashlib.sha256(Path(path).read_bytes()).hexdigest()
 
 
+@pytest.fixture(scope="session", autouse=True)
+def shared_databases_stay_unwritten():
+    """Every database of the shared data has the same bytes after the test session as
+    before it: the mapper, the readers and every test only ever read the user's files (and
+    pycolmap, which migrates a database it opens, only ever sees copies)."""
+    before = {p: sha256(p) for p in sorted(DATA.rglob("*.db"))} if DATA.is_dir() else {}
+    yield
+    changed = [str(p) for p, h in before.items() if not p.exists() or sha256(p) != h]
+    assert not changed, f"the test session changed shared databases: {changed}"
+
+
 def shared_path(*parts: str) -> Path:
     """A path under the shared data folder, or skip the test with the reason."""
     p = DATA.joinpath(*parts)
