@@ -689,11 +689,8 @@ def reconstruct_component(
     if best is None:
         return None
     with timer("final BA"):
-        free = best.principal_points is not None and best.principal_points["free"]
-        final_bundle_adjustment(best.reconstruction, dataclasses.replace(
-            options.metric_ba, refine_principal_point=free,
-            principal_point_camera_ids=tuple(sorted(best.principal_points["camera_params"]))
-            if free else None))
+        final_bundle_adjustment(best.reconstruction,
+                                _with_principal_points(options, best.principal_points).metric_ba)
     if best.reconstruction.num_reg_images() < options.min_model_size:
         return None
     return best
@@ -729,17 +726,9 @@ def _attempt(problem: ComponentProblem, projective_options: ProjectiveOptions,
                     choice.candidates[choice.chosen].explained, choice.core_observations)
         return None
     with timer("principal-point test"):
-        pp_test = principal_point_stage(choice, data, options)
-    choice.core_reconstruction = None  # (a whole reconstruction: not kept to the end)
-    if pp_test is not None and pp_test["free"]:  # from the test's converged cameras
-        options = dataclasses.replace(options, metric_ba=dataclasses.replace(
-            options.metric_ba, refine_principal_point=True,
-            principal_point_camera_ids=tuple(sorted(pp_test["camera_params"]))))
-        reg_ids = problem.image_ids[np.flatnonzero(proj.registered)]
-        choice.K, choice.R, choice.t = metric_cameras(pp_test.pop("reconstruction"), reg_ids)
-        choice.camera_params = pp_test["camera_params"]
-    elif pp_test is not None:
-        pp_test.pop("reconstruction")
+        pp_test = principal_point_stage(choice, problem.image_ids[proj.registered], data,
+                                        options)
+    options = _with_principal_points(options, pp_test)
     with timer("metric refinement"):
         try:
             metric = metric_refinement_stage(problem, proj, choice, data, options,
@@ -980,13 +969,15 @@ def choose_upgrade(problem: ComponentProblem, proj, sc, data: DatabaseData,
     return choice
 
 
-def principal_point_stage(choice: UpgradeChoice, data: DatabaseData,
+def principal_point_stage(choice: UpgradeChoice, reg_ids: np.ndarray, data: DatabaseData,
                           options: MapperOptions) -> dict | None:
     """Whether the metric refinement frees the principal points: every camera of the model
     shared by enough images, at COLMAP's default principal point, and the core tracks telling
-    it (estimators.metric_ba.check_principal_points); None when not tested."""
+    it (estimators.metric_ba.check_principal_points); None when not tested.  When they are
+    freed, ``choice`` starts the refinement from the test's converged cameras of ``reg_ids``
+    (its K, R, t and ``camera_params``).  ``choice.core_reconstruction`` is let go."""
     o = options.metric_ba
-    rec = choice.core_reconstruction
+    rec, choice.core_reconstruction = choice.core_reconstruction, None
     if o.refine_principal_point or rec is None or o.principal_point_min_images <= 0:
         return None
     cams = principal_point_cameras(rec, data.cameras, o.principal_point_min_images)
@@ -1001,6 +992,10 @@ def principal_point_stage(choice: UpgradeChoice, data: DatabaseData,
     info = check_principal_points(rec, cams, o)
     if info is None:
         return None
+    tested = info.pop("reconstruction")
+    if info["free"]:
+        choice.K, choice.R, choice.t = metric_cameras(tested, reg_ids)
+        choice.camera_params = info["camera_params"]
     shifts = ", ".join(f"camera {c} {s:.1f} px" for c, s in info["shift_px"].items())
     if info["free"]:
         logger.info("principal points refined: the core tracks tell them (%s from the image "
@@ -1015,6 +1010,16 @@ def principal_point_stage(choice: UpgradeChoice, data: DatabaseData,
                     "them (likelihood ratio %.3g ≤ %.3g; free: %s)", info["statistic"],
                     info["threshold"], shifts)
     return info
+
+
+def _with_principal_points(options: MapperOptions, test: dict | None) -> MapperOptions:
+    """``options`` with the metric BA freeing the principal points the test freed (and only
+    those cameras': metric_ba.principal_point_camera_ids); unchanged when it freed none."""
+    if test is None or not test["free"]:
+        return options
+    return dataclasses.replace(options, metric_ba=dataclasses.replace(
+        options.metric_ba, refine_principal_point=True,
+        principal_point_camera_ids=tuple(sorted(test["camera_params"]))))
 
 
 def metric_refinement_options(options: MapperOptions) -> MetricBAOptions:
