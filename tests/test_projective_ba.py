@@ -378,7 +378,7 @@ def test_compiled_camera_blocks_match_numpy(monkeypatch):
     lin = pba._linearize(Pn, Xn[st.tracks], st, ProjectiveBAOptions())
     Vinv = pba._inv_sym3(lin.V)
     Qt = np.matmul(lin.Qh, Vinv[st.track])
-    args = (Qt, lin.QhT, lin.XXt, st.pair_a, st.pair_b, st.pair_j, st.key_start)
+    args = (Qt, lin.QhT, lin.XXt, st.pair_a, st.pair_b, st.pair_j, st.pair_key, len(st.key_i))
     compiled = kernels.camera_pair_blocks(*args)
     monkeypatch.setenv("GPSFM_NO_NUMBA", "1")
     reference = kernels.camera_pair_blocks(*args)
@@ -396,6 +396,50 @@ def test_compiled_camera_blocks_match_numpy(monkeypatch):
         assert info_nb.iterations == info_np.iterations
         np.testing.assert_allclose(info_nb.final_cost, info_np.final_cost, rtol=1e-9)
         np.testing.assert_allclose(np.abs(np.sum(P_nb * P_np, axis=(1, 2))), 1.0, atol=1e-9)
+
+
+def test_compiled_linearization_matches_numpy_in_chunks(monkeypatch):
+    """The compiled linearisation and camera-pair sums, split into several chunks, equal the
+    numpy route, and are the same bits with one thread and with two."""
+    from gpsfm_colmap.estimators import kernels
+
+    if not kernels.available():
+        pytest.skip("numba is not installed")
+    P, X, view, track, xy, _, _ = _scene(n=8, m=120, sigma=1e-2, seed=5)
+    P, X = _perturb(P, X, 0.01)
+    n = len(P)
+    Pn = normalize_rows(P.reshape(n, 12)).reshape(n, 3, 4)
+    Xn = normalize_rows(X)
+    st = pba._build_structure(n, Xn, view, track, xy, None)
+    Xl = Xn[st.tracks]
+    opts = ProjectiveBAOptions(loss="huber")
+    monkeypatch.setattr(kernels, "_PAIRS_PER_CHUNK", 50)  # ~20 chunks, not one
+    runs = []
+    for threads in (1, 2):
+        kernels.set_num_threads(threads)
+        lin = pba._linearize(Pn, Xl, st, opts)
+        Qt = np.matmul(lin.Qh, pba._inv_sym3(lin.V)[st.track])
+        runs.append((lin, kernels.camera_pair_blocks(Qt, lin.QhT, lin.XXt, st.pair_a,
+                                                     st.pair_b, st.pair_j, st.pair_key,
+                                                     len(st.key_i)),
+                     pba._solve(lin, Pn, Xl, st, 1e-3, opts)))
+    kernels.set_num_threads(-1)
+    monkeypatch.setenv("GPSFM_NO_NUMBA", "1")
+    ref = pba._linearize(Pn, Xl, st, opts)
+    Qt = np.matmul(ref.Qh, pba._inv_sym3(ref.V)[st.track])
+    ref_blocks = kernels.camera_pair_blocks(Qt, ref.QhT, ref.XXt, st.pair_a, st.pair_b,
+                                            st.pair_j, st.pair_key, len(st.key_i))
+    for name in ("V", "g_p", "Qh", "U", "g_c", "c"):
+        a, b = getattr(runs[0][0], name), getattr(ref, name)
+        np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12 * np.abs(b).max(), err_msg=name)
+        assert np.array_equal(a, getattr(runs[1][0], name)), name  # thread count: same bits
+    np.testing.assert_allclose(runs[0][1], ref_blocks, rtol=1e-10,
+                               atol=1e-12 * np.abs(ref_blocks).max())
+    assert np.array_equal(runs[0][1], runs[1][1])
+    ref_step = pba._solve(ref, Pn, Xl, st, 1e-3, opts)  # Schur terms and back-substitution
+    for a, b, c in zip(runs[0][2][:2], runs[1][2][:2], ref_step[:2]):
+        np.testing.assert_allclose(a, c, rtol=1e-8, atol=1e-10 * np.abs(c).max())
+        assert np.array_equal(a, b)
 
 
 def test_a_first_compile_is_announced(tmp_path, monkeypatch, caplog):

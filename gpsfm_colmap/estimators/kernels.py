@@ -38,6 +38,7 @@ import numpy as np
 from ..log import logger
 
 __all__ = ["available", "set_num_threads", "get_num_threads", "camera_pair_blocks",
+           "linearize_blocks", "schur_reduce", "schur_back_substitute",
            "efns_prepare", "efns_outputs", "efns_solve", "efns_fields"]
 
 _numba = None
@@ -93,62 +94,312 @@ def _compile_camera_pair_blocks():
     nb = _numba
 
     @nb.njit(parallel=True, cache=True, nogil=True, fastmath={"contract"})
-    def kernel(Qt, QhT, XXt, pair_a, pair_b, pair_j, key_start, out):  # pragma: no cover
-        q = key_start.shape[0] - 1
-        for t in nb.prange(q):
-            acc = np.zeros((9, 16))
-            for p in range(key_start[t], key_start[t + 1]):
+    def kernel(Qt, QhT, XXt, pair_a, pair_b, pair_j, pair_key, n_chunks, buf,
+               out):  # pragma: no cover
+        n_pairs = pair_a.shape[0]
+        q = out.shape[0]
+        # Chunks of consecutive pairs (track order: a chunk's Qt, QhT and XXt rows are read
+        # nearly in sequence), each summed into its own buffer of all q blocks ...
+        for c in nb.prange(n_chunks):
+            lo = n_pairs * c // n_chunks
+            hi = n_pairs * (c + 1) // n_chunks
+            acc = buf[c]
+            for p in range(lo, hi):
                 a = pair_a[p]
                 b = pair_b[p]
                 j = pair_j[p]
+                row = acc[pair_key[p]]
                 for r in range(3):
-                    for c in range(3):
-                        m = (Qt[a, r, 0] * QhT[b, 0, c] + Qt[a, r, 1] * QhT[b, 1, c]
-                             + Qt[a, r, 2] * QhT[b, 2, c])
-                        row = acc[3 * r + c]
+                    q0 = Qt[a, r, 0]
+                    q1 = Qt[a, r, 1]
+                    q2 = Qt[a, r, 2]
+                    for cc in range(3):
+                        m = q0 * QhT[b, 0, cc] + q1 * QhT[b, 1, cc] + q2 * QhT[b, 2, cc]
+                        base = 16 * (3 * r + cc)
                         for uv in range(16):  # contiguous: vectorised
-                            row[uv] += m * XXt[j, uv]
-            # (9 = r c, 16 = u v) -> rows 4 r + u, columns 4 c + v of vec(P) row-major
+                            row[base + uv] += m * XXt[j, uv]
+        # ... then the buffers added in chunk order: the same sums whatever the thread count.
+        # (9 = r c, 16 = u v) -> rows 4 r + u, columns 4 c + v of vec(P) row-major
+        for t in nb.prange(q):
             for r in range(3):
-                for c in range(3):
+                for cc in range(3):
                     for u in range(4):
                         for v in range(4):
-                            out[t, 4 * r + u, 4 * c + v] = acc[3 * r + c, 4 * u + v]
+                            k = 16 * (3 * r + cc) + 4 * u + v
+                            acc_s = buf[0, t, k]
+                            for c in range(1, n_chunks):
+                                acc_s += buf[c, t, k]
+                            out[t, 4 * r + u, 4 * cc + v] = acc_s
 
     return kernel
 
 
+#: Chunks of the camera-pair sums (fixed, not the thread count, so that the sums do not depend
+#: on it), at most this many and at most ``_CHUNK_BUDGET`` bytes of buffers in all.
+_MAX_CHUNKS = 16
+_CHUNK_BUDGET = 256 * 2**20
+_PAIRS_PER_CHUNK = 20_000
+
+
 def camera_pair_blocks(Qt: np.ndarray, QhT: np.ndarray, XXt: np.ndarray, pair_a: np.ndarray,
-                       pair_b: np.ndarray, pair_j: np.ndarray, key_start: np.ndarray
+                       pair_b: np.ndarray, pair_j: np.ndarray, pair_key: np.ndarray, q: int
                        ) -> np.ndarray:
     """Σ over the observation pairs of each camera pair of (Q̂_a V⁻¹ Q̂_bᵀ) ⊗ (X_j X_jᵀ).
 
     Args:
         Qt: (k, 3, 3) Q̂_o V_j⁻¹ per observation; QhT: (k, 3, 3) Q̂_oᵀ.
         XXt: (m, 16) X_j X_jᵀ per point (row-major 4×4).
-        pair_a, pair_b, pair_j: (p,) the observations and the point of each pair, sorted by
-            camera pair; key_start: (q+1,) the pair range of each camera pair.
+        pair_a, pair_b, pair_j: (p,) the observations and the point of each pair, in track
+            order (the observations of a track are contiguous); pair_key: (p,) the camera pair
+            of each, in [0, q).
 
     Returns:
         (q, 12, 12) blocks, rows and columns ordered as vec(P) row-major (3 rows × 4).
+
+    The compiled kernel walks the pairs in track order, so that what one pair reads lies
+    beside what the last one read, and adds each into its camera pair's block (9 × 16 sums,
+    in cache up to thousands of camera pairs).  Walking them grouped by camera pair instead
+    (the previous kernel) gathered three scattered rows per pair: 3.5× slower on De Guerre
+    (584k pairs, 630 camera pairs: 138 → 40 ms with two threads).
     """
-    q = len(key_start) - 1
+    n_pairs = len(pair_a)
     if available():
         fn = _kernels.get("camera_pair_blocks")
         if fn is None:
             _announce_compile("_compile_camera_pair_blocks", "the projective BA's kernel")
             fn = _kernels["camera_pair_blocks"] = _compile_camera_pair_blocks()
+        n_chunks = int(max(1, min(_MAX_CHUNKS, n_pairs // _PAIRS_PER_CHUNK,
+                                  _CHUNK_BUDGET // max(1, q * 144 * 8))))
+        buf = np.zeros((n_chunks, q, 144))
         out = np.empty((q, 12, 12))
         fn(np.ascontiguousarray(Qt), np.ascontiguousarray(QhT), np.ascontiguousarray(XXt),
            pair_a.astype(np.int64, copy=False), pair_b.astype(np.int64, copy=False),
-           pair_j.astype(np.int64, copy=False), key_start.astype(np.int64, copy=False), out)
+           pair_j.astype(np.int64, copy=False), pair_key.astype(np.int64, copy=False),
+           n_chunks, buf, out)
         return out
-    R = np.empty((q, 9, 16))
+    # numpy: one GEMM (9 × p)(p × 16) per camera pair, over the pairs grouped by camera pair
+    order = np.argsort(pair_key, kind="stable")
+    key_start = np.searchsorted(pair_key[order], np.arange(q + 1))
+    pa, pb, pj = pair_a[order], pair_b[order], pair_j[order]
+    R = np.zeros((q, 9, 16))
     for t in range(q):
         s0, s1 = key_start[t], key_start[t + 1]
-        M = np.matmul(Qt.take(pair_a[s0:s1], axis=0), QhT.take(pair_b[s0:s1], axis=0))
-        np.dot(M.reshape(-1, 9).T, XXt.take(pair_j[s0:s1], axis=0), out=R[t])
+        M = np.matmul(Qt.take(pa[s0:s1], axis=0), QhT.take(pb[s0:s1], axis=0))
+        np.dot(M.reshape(-1, 9).T, XXt.take(pj[s0:s1], axis=0), out=R[t])
     return R.reshape(q, 3, 3, 4, 4).transpose(0, 1, 3, 2, 4).reshape(q, 12, 12)
+
+
+def _compile_linearize_blocks():
+    nb = _numba
+
+    @nb.njit(parallel=True, cache=True, nogil=True, fastmath={"contract"})
+    def kernel(P, X, C, view, track, e, r, w, omega, track_start, n_chunks, V, g_p, Qh,
+               T_buf, gc_buf):  # pragma: no cover
+        m = track_start.shape[0]
+        k = view.shape[0]
+        for c in nb.prange(n_chunks):
+            t0 = m * c // n_chunks
+            t1 = m * (c + 1) // n_chunks
+            T = T_buf[c]
+            gc = gc_buf[c]
+            JX = np.empty((2, 4))
+            Jp = np.empty((2, 3))
+            for j in range(t0, t1):
+                o1 = track_start[j + 1] if j + 1 < m else k
+                for a in range(3):
+                    g_p[j, a] = 0.0
+                    for b in range(3):
+                        V[j, a, b] = 0.0
+                for o in range(track_start[j], o1):
+                    i = view[o]
+                    xh = e[o, 0]
+                    yh = e[o, 1]
+                    wo = w[o]
+                    om = omega[o]
+                    for b in range(4):
+                        JX[0, b] = (P[i, 0, b] - xh * P[i, 2, b]) / wo
+                        JX[1, b] = (P[i, 1, b] - yh * P[i, 2, b]) / wo
+                    for a in range(2):
+                        for t in range(3):
+                            Jp[a, t] = (JX[a, 0] * C[j, 0, t] + JX[a, 1] * C[j, 1, t]
+                                        + JX[a, 2] * C[j, 2, t] + JX[a, 3] * C[j, 3, t])
+                    for a in range(3):
+                        wa0 = Jp[0, a] * om
+                        wa1 = Jp[1, a] * om
+                        for b in range(3):
+                            V[j, a, b] += wa0 * Jp[0, b] + wa1 * Jp[1, b]
+                        g_p[j, a] += wa0 * r[o, 0] + wa1 * r[o, 1]
+                        Qh[o, 0, a] = wa0 / wo
+                        Qh[o, 1, a] = wa1 / wo
+                        Qh[o, 2, a] = -(xh * wa0 + yh * wa1) / wo
+                    cw = om / (wo * wo)
+                    c0 = cw
+                    c1 = -cw * xh
+                    c2 = -cw * yh
+                    c3 = cw * (xh * xh + yh * yh)
+                    for u in range(4):
+                        xu = X[j, u]
+                        for v in range(4):
+                            xx = xu * X[j, v]
+                            T[i, 0, 4 * u + v] += c0 * xx
+                            T[i, 1, 4 * u + v] += c1 * xx
+                            T[i, 2, 4 * u + v] += c2 * xx
+                            T[i, 3, 4 * u + v] += c3 * xx
+                    s = om / wo
+                    g0 = s * r[o, 0]
+                    g1 = s * r[o, 1]
+                    g2 = -(xh * g0 + yh * g1)
+                    for b in range(4):
+                        gc[i, b] += g0 * X[j, b]
+                        gc[i, 4 + b] += g1 * X[j, b]
+                        gc[i, 8 + b] += g2 * X[j, b]
+
+    return kernel
+
+
+def linearize_blocks(P: np.ndarray, X: np.ndarray, C: np.ndarray, view: np.ndarray,
+                     track: np.ndarray, e: np.ndarray, r: np.ndarray, w: np.ndarray,
+                     omega: np.ndarray, track_start: np.ndarray):
+    """The projective BA's per-observation sums in one compiled pass (projective_ba._linearize
+    has the same in numpy, the fallback, and the notation): observations sorted by track.
+
+    Args:
+        P: (n, 3, 4) cameras; X: (m, 4) points; C: (m, 4, 3) their tangent bases.
+        view, track: (k,) of each observation; e: (k, 2) projections (x̂, ŷ); r: (k, 2)
+            residuals; w: (k,) safe depths; omega: (k,) IRLS weights; track_start: (m,).
+
+    Returns:
+        V (m, 3, 3), g_p (m, 3), Q̂ (k, 3, 3), T (n, 4, 16) (the four distinct coefficients
+        of each camera's diagonal block times vec(X Xᵀ), summed), g_c (n, 12); or None when
+        numba is unavailable.
+
+    numpy spent ~80 ms on these at De Guerre's 106k observations, in (k, 2, 4) temporaries,
+    batched 2×4 @ 4×3 products and a sparse product; here each observation is read once.
+    Tracks are split into a fixed number of chunks (not the thread count), each with its own
+    per-camera sums, added in chunk order: the result does not depend on the threads.
+    """
+    if not available():
+        return None
+    fn = _kernels.get("linearize_blocks")
+    if fn is None:
+        _announce_compile("_compile_linearize_blocks", "the projective BA's linearisation")
+        fn = _kernels["linearize_blocks"] = _compile_linearize_blocks()
+    n, m, k = len(P), len(X), len(view)
+    n_chunks = int(max(1, min(_MAX_CHUNKS, k // _PAIRS_PER_CHUNK)))
+    V = np.empty((m, 3, 3))
+    g_p = np.empty((m, 3))
+    Qh = np.empty((k, 3, 3))
+    T_buf = np.zeros((n_chunks, n, 4, 16))
+    gc_buf = np.zeros((n_chunks, n, 12))
+    fn(np.ascontiguousarray(P, dtype=float), np.ascontiguousarray(X, dtype=float),
+       np.ascontiguousarray(C, dtype=float), view.astype(np.int64, copy=False),
+       track.astype(np.int64, copy=False), np.ascontiguousarray(e), np.ascontiguousarray(r),
+       np.ascontiguousarray(w), np.ascontiguousarray(omega, dtype=float),
+       track_start.astype(np.int64, copy=False), n_chunks, V, g_p, Qh, T_buf, gc_buf)
+    # (chunk order, as the pair sums: a cumulative sum's last row)
+    T = T_buf[0].copy()
+    g_c = gc_buf[0].copy()
+    for c in range(1, n_chunks):
+        T += T_buf[c]
+        g_c += gc_buf[c]
+    return V, g_p, Qh, T, g_c
+
+
+def _compile_schur_terms():
+    nb = _numba
+
+    @nb.njit(parallel=True, cache=True, nogil=True, fastmath={"contract"})
+    def reduce_kernel(Qh, Vinv, g_p, X, view, track_start, n_chunks, Qt, h_buf
+                      ):  # pragma: no cover
+        m = track_start.shape[0]
+        k = view.shape[0]
+        for c in nb.prange(n_chunks):
+            h = h_buf[c]
+            for j in range(m * c // n_chunks, m * (c + 1) // n_chunks):
+                o1 = track_start[j + 1] if j + 1 < m else k
+                for o in range(track_start[j], o1):
+                    i = view[o]
+                    for a in range(3):
+                        za = 0.0
+                        for b in range(3):
+                            t = (Qh[o, a, 0] * Vinv[j, 0, b] + Qh[o, a, 1] * Vinv[j, 1, b]
+                                 + Qh[o, a, 2] * Vinv[j, 2, b])
+                            Qt[o, a, b] = t
+                            za += t * g_p[j, b]
+                        for u in range(4):
+                            h[i, 4 * a + u] += za * X[j, u]
+
+    @nb.njit(parallel=True, cache=True, nogil=True, fastmath={"contract"})
+    def back_kernel(Qh, Vinv, g_p, X, dP, view, track_start, dp):  # pragma: no cover
+        m = track_start.shape[0]
+        k = view.shape[0]
+        for j in nb.prange(m):
+            o1 = track_start[j + 1] if j + 1 < m else k
+            w0 = 0.0
+            w1 = 0.0
+            w2 = 0.0
+            for o in range(track_start[j], o1):
+                i = view[o]
+                y0 = dP[i, 0, 0] * X[j, 0] + dP[i, 0, 1] * X[j, 1] + dP[i, 0, 2] * X[j, 2] \
+                    + dP[i, 0, 3] * X[j, 3]
+                y1 = dP[i, 1, 0] * X[j, 0] + dP[i, 1, 1] * X[j, 1] + dP[i, 1, 2] * X[j, 2] \
+                    + dP[i, 1, 3] * X[j, 3]
+                y2 = dP[i, 2, 0] * X[j, 0] + dP[i, 2, 1] * X[j, 1] + dP[i, 2, 2] * X[j, 2] \
+                    + dP[i, 2, 3] * X[j, 3]
+                w0 += Qh[o, 0, 0] * y0 + Qh[o, 1, 0] * y1 + Qh[o, 2, 0] * y2
+                w1 += Qh[o, 0, 1] * y0 + Qh[o, 1, 1] * y1 + Qh[o, 2, 1] * y2
+                w2 += Qh[o, 0, 2] * y0 + Qh[o, 1, 2] * y1 + Qh[o, 2, 2] * y2
+            b0 = -g_p[j, 0] - w0
+            b1 = -g_p[j, 1] - w1
+            b2 = -g_p[j, 2] - w2
+            for a in range(3):
+                dp[j, a] = Vinv[j, a, 0] * b0 + Vinv[j, a, 1] * b1 + Vinv[j, a, 2] * b2
+
+    return reduce_kernel, back_kernel
+
+
+def _schur_kernels():
+    fns = _kernels.get("schur_terms")
+    if fns is None:
+        _announce_compile("_compile_schur_terms", "the projective BA's Schur terms")
+        fns = _kernels["schur_terms"] = _compile_schur_terms()
+    return fns
+
+
+def schur_reduce(Qh: np.ndarray, Vinv: np.ndarray, g_p: np.ndarray, X: np.ndarray,
+                 view: np.ndarray, track_start: np.ndarray, n_views: int):
+    """Q̂_o V_j⁻¹ (k, 3, 3) and the reduced right-hand side's Σ_o W_o V⁻¹ g_p (n, 12), W_o z =
+    X_j ⊗ (Q̂_o z), in one compiled pass over the observations (sorted by track); None without
+    numba.  Per-camera sums in a fixed number of chunks, added in order (thread-independent).
+    """
+    if not available():
+        return None
+    fn, _ = _schur_kernels()
+    k = len(view)
+    n_chunks = int(max(1, min(_MAX_CHUNKS, k // _PAIRS_PER_CHUNK)))
+    Qt = np.empty((k, 3, 3))
+    h_buf = np.zeros((n_chunks, n_views, 12))
+    fn(np.ascontiguousarray(Qh), np.ascontiguousarray(Vinv), np.ascontiguousarray(g_p),
+       np.ascontiguousarray(X, dtype=float), view.astype(np.int64, copy=False),
+       track_start.astype(np.int64, copy=False), n_chunks, Qt, h_buf)
+    h = h_buf[0].copy()
+    for c in range(1, n_chunks):
+        h += h_buf[c]
+    return Qt, h
+
+
+def schur_back_substitute(Qh: np.ndarray, Vinv: np.ndarray, g_p: np.ndarray, X: np.ndarray,
+                          dP: np.ndarray, view: np.ndarray, track_start: np.ndarray):
+    """The points' step δ_p = V⁻¹(−g_p − Σ_o Q̂_oᵀ (ΔP_i X_j)) (m, 3), compiled; None without
+    numba."""
+    if not available():
+        return None
+    _, fn = _schur_kernels()
+    dp = np.empty((len(X), 3))
+    fn(np.ascontiguousarray(Qh), np.ascontiguousarray(Vinv), np.ascontiguousarray(g_p),
+       np.ascontiguousarray(X, dtype=float), np.ascontiguousarray(dP, dtype=float),
+       view.astype(np.int64, copy=False), track_start.astype(np.int64, copy=False), dp)
+    return dp
 
 
 # ---------------------------------------------------------------------------------------------

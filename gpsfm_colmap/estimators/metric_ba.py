@@ -536,7 +536,9 @@ def check_principal_points(rec: pycolmap.Reconstruction, camera_ids: Sequence[in
     "initial_cost", "final_cost" (C0, C1), "seconds", "reconstruction"`` (the copy after the
     second BA: a start for the refinement)``}``.
     """
-    from scipy.stats import chi2
+    # scipy.special, not scipy.stats: the same quantile (chdtri = chi2.isf) without the 1 s
+    # import of scipy.stats, a fifth of a small scene's run
+    from scipy.special import chdtri
 
     o = options or MetricBAOptions()
     camera_ids = [int(c) for c in camera_ids if int(c) in rec.cameras]
@@ -566,7 +568,7 @@ def check_principal_points(rec: pycolmap.Reconstruction, camera_ids: Sequence[in
                          constant_camera_ids=others)
     c0, c1, m = free["initial_cost"], free["final_cost"], free["num_residuals"]
     statistic = float(m * (c0 - c1) / c0) if c0 > 0 else 0.0
-    threshold = float(chi2.isf(o.principal_point_significance, 2 * len(camera_ids)))
+    threshold = float(chdtri(2 * len(camera_ids), o.principal_point_significance))
     shift = {c: float(np.linalg.norm(pp(c) - pp0[c])) for c in camera_ids}
     within = bool(fixed["usable"] and free["usable"]) and all(
         np.isfinite(s) and s <= o.max_principal_point_shift *

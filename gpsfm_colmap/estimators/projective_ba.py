@@ -68,7 +68,13 @@ import scipy.sparse
 import scipy.sparse.linalg
 
 from ..log import Ticker, logger
-from .kernels import camera_pair_blocks, get_num_threads
+from .kernels import (
+    camera_pair_blocks,
+    get_num_threads,
+    linearize_blocks,
+    schur_back_substitute,
+    schur_reduce,
+)
 from .linalg import BLASThreads, SingleThreadedBLAS, normalize_rows
 from .triangulation import TriangulationOptions, triangulate_tracks
 
@@ -229,10 +235,10 @@ class _Structure:
     tracks: np.ndarray  # (m,) global index of each local track
     A_view: scipy.sparse.csr_matrix  # (n, k) indicator
     A_track: scipy.sparse.csr_matrix  # (m, k) indicator
-    pair_a: np.ndarray  # (p,) observation a of each pair, pairs sorted by camera pair
+    pair_a: np.ndarray  # (p,) observation a of each pair, pairs in track order
     pair_b: np.ndarray  # (p,)
     pair_j: np.ndarray  # (p,) local track of the pair
-    key_start: np.ndarray  # (q+1,) pair ranges per camera pair
+    pair_key: np.ndarray  # (p,) camera pair of each pair, in [0, q)
     key_i: np.ndarray  # (q,) camera i ≤ k of each camera pair
     key_k: np.ndarray  # (q,)
     delta: float | np.ndarray  # Huber δ, scalar or (k,)
@@ -290,10 +296,12 @@ def _build_structure(
     dup = (pa != pb) & (view[pa] == view[pb])
     if np.any(dup):
         pa, pb = np.r_[pa, pb[dup]], np.r_[pb, pa[dup]]
+    # Pairs stay in track order (what camera_pair_blocks reads stays local); the camera pair
+    # (key) of each is an index into the sorted distinct keys.
+    order = np.argsort(pa, kind="stable")
+    pa, pb = pa[order], pb[order]
     key = view[pa].astype(np.int64) * n_views + view[pb]
-    order = np.argsort(key, kind="stable")
-    pa, pb, key = pa[order], pb[order], key[order]
-    ukey, kstart = np.unique(key, return_index=True)
+    ukey, pair_key = np.unique(key, return_inverse=True)
     return _Structure(
         n_views=n_views,
         sel=sel,
@@ -306,7 +314,7 @@ def _build_structure(
         pair_a=pa,
         pair_b=pb,
         pair_j=track[pa],
-        key_start=np.r_[kstart, len(pa)],
+        pair_key=pair_key.astype(np.intp),
         key_i=(ukey // n_views).astype(np.intp),
         key_k=(ukey % n_views).astype(np.intp),
         delta=_obs_delta(huber_delta, view),
@@ -359,23 +367,23 @@ class _Linearization:
     XXt: np.ndarray  # (m, 16) X_j X_jᵀ per point
 
 
-def _linearize(P: np.ndarray, X: np.ndarray, st: _Structure, opts: ProjectiveBAOptions,
-               proj: tuple | None = None) -> _Linearization:
-    """Cost, gradient and the blocks of JᵀωJ at (P (n,3,4), X (m,4)), IRLS weights ω = ρ'.
+def _camera_diagonal_blocks(T: np.ndarray) -> np.ndarray:
+    """U (n, 12, 12) from T (n, 4, 4, 4): the four distinct coefficients of E_o (below) times
+    X Xᵀ, summed per camera, placed in the 3×3 pattern of E."""
+    n = len(T)
+    U = np.zeros((n, 3, 4, 3, 4))
+    for a, b, t in ((0, 0, 0), (1, 1, 0), (0, 2, 1), (2, 0, 1), (1, 2, 2), (2, 1, 2), (2, 2, 3)):
+        U[:, a, :, b, :] = T[:, t]
+    return U.reshape(n, 12, 12)
 
-    ``proj``: _project's output at (P, X) when already computed."""
-    n, m = st.n_views, len(st.tracks)
+
+def _linearize_numpy(P, X, C, st: _Structure, Pg, e, r, w, omega):
+    """V, g_p, Q̂, U, g_c of _linearize in numpy (kernels.linearize_blocks compiled)."""
+    n = st.n_views
     view, track = st.view, st.track
-    Pg, uvw, w, valid = proj if proj is not None else _project(P, X, view, track, opts.min_depth)
+    m = len(X)
     Xg = np.take(X, track, axis=0)  # (k, 4)
-    e = uvw[:, :2] / w[:, None]  # (k, 2) projections (x̂, ŷ)
     xh, yh = e[:, 0], e[:, 1]
-    r = e - st.xy  # (k, 2)
-    s = np.einsum("ki,ki->k", r, r)
-    rho, omega = _huber(s, st.delta, opts.loss)
-    omega = np.where(valid, omega, 0.0)
-    cost = 0.5 * float(rho.sum())
-    C = _tangent_bases(X)  # (m, 4, 3)
 
     # Point Jacobian J_X (k, 2, 4) = (1/w)[P¹ − x̂P³; P² − ŷP³], tangent J_p = J_X C (k, 2, 3).
     JX = Pg[:, :2, :] - e[:, :, None] * Pg[:, 2:3, :]
@@ -408,16 +416,35 @@ def _linearize(P: np.ndarray, X: np.ndarray, st: _Structure, opts: ProjectiveBAO
     for i in range(n):
         if vs[i + 1] > vs[i]:
             np.dot(coef_v[vs[i]:vs[i + 1]].T, XX_v[vs[i]:vs[i + 1]], out=T[i])
-    T = T.reshape(n, 4, 4, 4)
-    U = np.zeros((n, 3, 4, 3, 4))
-    for a, b, t in ((0, 0, 0), (1, 1, 0), (0, 2, 1), (2, 0, 1), (1, 2, 2), (2, 1, 2), (2, 2, 3)):
-        U[:, a, :, b, :] = T[:, t]
-    U = U.reshape(n, 12, 12)
+    U = _camera_diagonal_blocks(T.reshape(n, 4, 4, 4))
 
     # Camera gradient: Σ J_Pᵀ ω r = Σ X/w ⊗ ω[r_x, r_y, −(x̂ r_x + ŷ r_y)].
     gr = (omega / w)[:, None] * np.stack([r[:, 0], r[:, 1], -(xh * r[:, 0] + yh * r[:, 1])], axis=1)
     g_c = st.A_view @ (gr[:, :, None] * Xg[:, None, :]).reshape(-1, 12)
+    return V, g_p, Qh, U, g_c
 
+
+def _linearize(P: np.ndarray, X: np.ndarray, st: _Structure, opts: ProjectiveBAOptions,
+               proj: tuple | None = None) -> _Linearization:
+    """Cost, gradient and the blocks of JᵀωJ at (P (n,3,4), X (m,4)), IRLS weights ω = ρ'.
+
+    ``proj``: _project's output at (P, X) when already computed."""
+    n = st.n_views
+    view, track = st.view, st.track
+    Pg, uvw, w, valid = proj if proj is not None else _project(P, X, view, track, opts.min_depth)
+    e = uvw[:, :2] / w[:, None]  # (k, 2) projections (x̂, ŷ)
+    r = e - st.xy  # (k, 2)
+    s = np.einsum("ki,ki->k", r, r)
+    rho, omega = _huber(s, st.delta, opts.loss)
+    omega = np.where(valid, omega, 0.0)
+    cost = 0.5 * float(rho.sum())
+    C = _tangent_bases(X)  # (m, 4, 3)
+    blocks = linearize_blocks(P, X, C, view, track, e, r, w, omega, st.track_start)
+    if blocks is not None:
+        V, g_p, Qh, T, g_c = blocks
+        U = _camera_diagonal_blocks(T.reshape(n, 4, 4, 4))
+    else:
+        V, g_p, Qh, U, g_c = _linearize_numpy(P, X, C, st, Pg, e, r, w, omega)
     # Scale penalty for the ambient camera parametrisation (see _solve): of the size of U_i.
     p = P.reshape(n, 12)
     c = np.maximum(np.trace(U, axis1=1, axis2=2) / 12.0, opts.min_diagonal)
@@ -445,13 +472,20 @@ def _solve(lin: _Linearization, P: np.ndarray, X: np.ndarray, st: _Structure, la
     Vinv = _inv_sym3(Vl)  # (m, 3, 3)
 
     track = st.track
-    # (np.take and matmul on contiguous stacks: ~3x faster than fancy indexing and einsum here.)
-    Qt = np.matmul(lin.Qh, np.take(Vinv, track, axis=0))  # Q̂_a V⁻¹ (k, 3, 3)
-    # Per camera pair (i, k): Σ_pairs M_ab ⊗ X_jX_jᵀ with M_ab = Q̂_a V⁻¹ Q̂_bᵀ (3×3), one GEMM
-    # (9 × p)(p × 16) per camera pair; M and the X_jX_jᵀ gathered per camera pair too (stays in
-    # cache: 25 % faster than whole-array gathers on De Guerre).
+    # rhs = −g_c + Σ_a W_a V⁻¹ g_p,  W_a z = X ⊗ (Q̂_a z).
+    reduced = schur_reduce(lin.Qh, Vinv, lin.g_p, X, st.view, st.track_start, n)
+    Xg = None
+    if reduced is not None:
+        Qt, h = reduced
+    else:
+        # (np.take and matmul on contiguous stacks: ~3x faster than fancy indexing and einsum.)
+        Qt = np.matmul(lin.Qh, np.take(Vinv, track, axis=0))  # Q̂_a V⁻¹ (k, 3, 3)
+        z = np.einsum("kab,kb->ka", Qt, np.take(lin.g_p, track, axis=0))  # (k, 3)
+        Xg = np.take(X, track, axis=0)
+        h = st.A_view @ (z[:, :, None] * Xg[:, None, :]).reshape(-1, 12)
+    # Per camera pair (i, k): Σ_pairs M_ab ⊗ X_jX_jᵀ with M_ab = Q̂_a V⁻¹ Q̂_bᵀ (3×3).
     R12 = camera_pair_blocks(Qt, lin.QhT, lin.XXt, st.pair_a, st.pair_b, st.pair_j,
-                             st.key_start)
+                             st.pair_key, len(st.key_i))
 
     # Reduced camera system blocks: diagonal U_i + λD_i + c_i p_ipᵢᵀ − R_ii, off-diagonal −R_ik.
     diag = st.key_i == st.key_k
@@ -460,10 +494,6 @@ def _solve(lin: _Linearization, P: np.ndarray, X: np.ndarray, st: _Structure, la
     Ud[:, np.arange(12), np.arange(12)] += lam * Dc
     Ud[st.key_i[diag]] -= R12[diag]  # one diagonal key per camera: unique indices
 
-    # rhs = −g_c + Σ_a W_a V⁻¹ g_p,  W_a z = X ⊗ (Q̂_a z).
-    z = np.einsum("kab,kb->ka", Qt, np.take(lin.g_p, track, axis=0))  # (k, 3)
-    Xg = np.take(X, track, axis=0)
-    h = st.A_view @ (z[:, :, None] * Xg[:, None, :]).reshape(-1, 12)
     rhs = (h - lin.g_c).ravel()
     try:
         density = (n + 2 * int(off.sum())) / float(n * n)  # nonzero blocks of S
@@ -503,9 +533,12 @@ def _solve(lin: _Linearization, P: np.ndarray, X: np.ndarray, st: _Structure, la
         return None
     # δ_p = V⁻¹(−g_p − Σ_a W_aᵀ δP_i),  W_aᵀ δP = Q̂_aᵀ (ΔP_i X_j).
     dP = dc.reshape(n, 3, 4)
-    y = np.einsum("kab,kb->ka", np.take(dP, st.view, axis=0), Xg)  # (k, 3)
-    wt = np.add.reduceat(np.einsum("kba,kb->ka", lin.Qh, y), st.track_start, axis=0)
-    dp = np.einsum("mab,mb->ma", Vinv, -lin.g_p - wt)
+    dp = schur_back_substitute(lin.Qh, Vinv, lin.g_p, X, dP, st.view, st.track_start)
+    if dp is None:
+        Xg = np.take(X, track, axis=0) if Xg is None else Xg
+        y = np.einsum("kab,kb->ka", np.take(dP, st.view, axis=0), Xg)  # (k, 3)
+        wt = np.add.reduceat(np.einsum("kba,kb->ka", lin.Qh, y), st.track_start, axis=0)
+        dp = np.einsum("mab,mb->ma", Vinv, -lin.g_p - wt)
     # Predicted decrease of the model: ½ δᵀ(Λδ − g), Λ the damping (+ scale penalty).
     pen = lin.c * np.einsum("ni,ni->n", lin.p, dc) ** 2
     pred = 0.5 * (float(np.sum(dc * (lam * Dc * dc - lin.g_c)) + pen.sum())
