@@ -138,3 +138,32 @@ def _pp_of(rec, c):
 
 def _pp_of_params(rec, c, params):
     return np.asarray(params)[list(rec.cameras[c].principal_point_idxs())]
+
+
+def test_a_fixed_bundle_adjustment_stopped_early_does_not_free_it(tmp_path, monkeypatch):
+    """The ratio needs two optima: when the fixed BA stops short of its own (here cut to two
+    iterations; in practice Ceres' relative tolerance in a long valley), the free BA removes
+    the rest, principal point or not.  A third BA, fixed again from the free optimum, gives
+    the fixed optimum: a centred principal point stays; an off-centre one is still found."""
+    from gpsfm_colmap.estimators import metric_ba
+
+    real = metric_ba.bundle_adjust
+    calls = []
+
+    def first_cut_short(rec, options=None, **kw):
+        calls.append(options)
+        if len(calls) == 1:  # the test's first (fixed) BA
+            options = dataclasses.replace(options, max_num_iterations=2)
+        return real(rec, options, **kw)
+
+    db = tmp_path / "db.db"
+    make_demo_database(db, num_images=8, seed=0)
+    rec = pycolmap.Reconstruction(_run(db).reconstruction)
+    rng = np.random.default_rng(0)
+    for point in rec.points3D.values():  # off the optimum: 2 iterations do not get back
+        point.xyz = point.xyz + rng.normal(0.0, 0.05, 3)
+    cam_ids = list(rec.cameras)
+    monkeypatch.setattr(metric_ba, "bundle_adjust", first_cut_short)
+    res = metric_ba.check_principal_points(rec, cam_ids, metric_ba.MetricBAOptions())
+    assert len(calls) == 3 and res["rechecked"]  # cut short: the first two said "free"
+    assert not res["free"] and res["statistic"] < res["threshold"]

@@ -378,7 +378,8 @@ def test_compiled_camera_blocks_match_numpy(monkeypatch):
     lin = pba._linearize(Pn, Xn[st.tracks], st, ProjectiveBAOptions())
     Vinv = pba._inv_sym3(lin.V)
     Qt = np.matmul(lin.Qh, Vinv[st.track])
-    args = (Qt, lin.QhT, lin.XXt, st.pair_a, st.pair_b, st.pair_j, st.pair_key, len(st.key_i))
+    args = (Qt, lin.QhT, lin.XXt, st.pair_a, st.pair_b, st.pair_j, st.pair_key, len(st.key_i),
+            st.pair_cam_start)
     compiled = kernels.camera_pair_blocks(*args)
     monkeypatch.setenv("GPSFM_NO_NUMBA", "1")
     reference = kernels.camera_pair_blocks(*args)
@@ -413,7 +414,7 @@ def test_compiled_linearization_matches_numpy_in_chunks(monkeypatch):
     st = pba._build_structure(n, Xn, view, track, xy, None)
     Xl = Xn[st.tracks]
     opts = ProjectiveBAOptions(loss="huber")
-    monkeypatch.setattr(kernels, "_PAIRS_PER_CHUNK", 50)  # ~20 chunks, not one
+    monkeypatch.setattr(kernels, "_OBS_PER_CHUNK", 50)  # ~20 chunks, not one
     runs = []
     for threads in (1, 2):
         kernels.set_num_threads(threads)
@@ -421,14 +422,15 @@ def test_compiled_linearization_matches_numpy_in_chunks(monkeypatch):
         Qt = np.matmul(lin.Qh, pba._inv_sym3(lin.V)[st.track])
         runs.append((lin, kernels.camera_pair_blocks(Qt, lin.QhT, lin.XXt, st.pair_a,
                                                      st.pair_b, st.pair_j, st.pair_key,
-                                                     len(st.key_i)),
+                                                     len(st.key_i), st.pair_cam_start),
                      pba._solve(lin, Pn, Xl, st, 1e-3, opts)))
     kernels.set_num_threads(-1)
     monkeypatch.setenv("GPSFM_NO_NUMBA", "1")
     ref = pba._linearize(Pn, Xl, st, opts)
     Qt = np.matmul(ref.Qh, pba._inv_sym3(ref.V)[st.track])
     ref_blocks = kernels.camera_pair_blocks(Qt, ref.QhT, ref.XXt, st.pair_a, st.pair_b,
-                                            st.pair_j, st.pair_key, len(st.key_i))
+                                            st.pair_j, st.pair_key, len(st.key_i),
+                                            st.pair_cam_start)
     for name in ("V", "g_p", "Qh", "U", "g_c", "c"):
         a, b = getattr(runs[0][0], name), getattr(ref, name)
         np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12 * np.abs(b).max(), err_msg=name)

@@ -94,17 +94,16 @@ def _compile_camera_pair_blocks():
     nb = _numba
 
     @nb.njit(parallel=True, cache=True, nogil=True, fastmath={"contract"})
-    def kernel(Qt, QhT, XXt, pair_a, pair_b, pair_j, pair_key, n_chunks, buf,
+    def kernel(Qt, QhT, XXt, pair_a, pair_b, pair_j, pair_key, cam_start, cam_order, acc,
                out):  # pragma: no cover
-        n_pairs = pair_a.shape[0]
-        q = out.shape[0]
-        # Chunks of consecutive pairs (track order: a chunk's Qt, QhT and XXt rows are read
-        # nearly in sequence), each summed into its own buffer of all q blocks ...
-        for c in nb.prange(n_chunks):
-            lo = n_pairs * c // n_chunks
-            hi = n_pairs * (c + 1) // n_chunks
-            acc = buf[c]
-            for p in range(lo, hi):
+        # Each camera i sums the pairs whose first observation is in it (their camera pairs
+        # (i, k) are its own rows of the output: no two threads write the same block, and the
+        # order of the sums is fixed, whatever the thread count); its pairs are in track
+        # order, so what one pair reads lies just after what the last one read.
+        n = cam_start.shape[0] - 1
+        for u in nb.prange(n):
+            i = cam_order[u]
+            for p in range(cam_start[i], cam_start[i + 1]):
                 a = pair_a[p]
                 b = pair_b[p]
                 j = pair_j[p]
@@ -118,64 +117,62 @@ def _compile_camera_pair_blocks():
                         base = 16 * (3 * r + cc)
                         for uv in range(16):  # contiguous: vectorised
                             row[base + uv] += m * XXt[j, uv]
-        # ... then the buffers added in chunk order: the same sums whatever the thread count.
         # (9 = r c, 16 = u v) -> rows 4 r + u, columns 4 c + v of vec(P) row-major
-        for t in nb.prange(q):
+        for t in nb.prange(out.shape[0]):
             for r in range(3):
                 for cc in range(3):
                     for u in range(4):
                         for v in range(4):
-                            k = 16 * (3 * r + cc) + 4 * u + v
-                            acc_s = buf[0, t, k]
-                            for c in range(1, n_chunks):
-                                acc_s += buf[c, t, k]
-                            out[t, 4 * r + u, 4 * cc + v] = acc_s
+                            out[t, 4 * r + u, 4 * cc + v] = acc[t, 16 * (3 * r + cc) + 4 * u + v]
 
     return kernel
 
 
-#: Chunks of the camera-pair sums (fixed, not the thread count, so that the sums do not depend
-#: on it), at most this many and at most ``_CHUNK_BUDGET`` bytes of buffers in all.
+#: Chunks of the per-observation sums of the linearisation and the Schur terms (fixed, not the
+#: thread count, so that the sums do not depend on it): at most this many, of at least
+#: ``_OBS_PER_CHUNK`` observations.
 _MAX_CHUNKS = 16
-_CHUNK_BUDGET = 256 * 2**20
-_PAIRS_PER_CHUNK = 20_000
+_OBS_PER_CHUNK = 20_000
 
 
 def camera_pair_blocks(Qt: np.ndarray, QhT: np.ndarray, XXt: np.ndarray, pair_a: np.ndarray,
-                       pair_b: np.ndarray, pair_j: np.ndarray, pair_key: np.ndarray, q: int
-                       ) -> np.ndarray:
+                       pair_b: np.ndarray, pair_j: np.ndarray, pair_key: np.ndarray, q: int,
+                       cam_start: np.ndarray) -> np.ndarray:
     """Σ over the observation pairs of each camera pair of (Q̂_a V⁻¹ Q̂_bᵀ) ⊗ (X_j X_jᵀ).
 
     Args:
         Qt: (k, 3, 3) Q̂_o V_j⁻¹ per observation; QhT: (k, 3, 3) Q̂_oᵀ.
         XXt: (m, 16) X_j X_jᵀ per point (row-major 4×4).
-        pair_a, pair_b, pair_j: (p,) the observations and the point of each pair, in track
-            order (the observations of a track are contiguous); pair_key: (p,) the camera pair
-            of each, in [0, q).
+        pair_a, pair_b, pair_j: (p,) the observations and the point of each pair, sorted by
+            the camera of a, then in track order; pair_key: (p,) the camera pair of each, in
+            [0, q); cam_start: (n+1,) the pair range of each camera (of a).
 
     Returns:
         (q, 12, 12) blocks, rows and columns ordered as vec(P) row-major (3 rows × 4).
 
-    The compiled kernel walks the pairs in track order, so that what one pair reads lies
-    beside what the last one read, and adds each into its camera pair's block (9 × 16 sums,
-    in cache up to thousands of camera pairs).  Walking them grouped by camera pair instead
-    (the previous kernel) gathered three scattered rows per pair: 3.5× slower on De Guerre
-    (584k pairs, 630 camera pairs: 138 → 40 ms with two threads).
+    The compiled kernel gives each camera its own pairs (their blocks are its rows: no
+    buffers, no write conflicts) and walks them in track order, so that what one pair reads
+    lies beside what the last one read.  Walking the pairs grouped by camera pair instead (the
+    previous kernel) gathered three scattered rows per pair: 2.7× slower on De Guerre (584k
+    pairs, 630 camera pairs: 138 → 51 ms with two threads).
     """
-    n_pairs = len(pair_a)
     if available():
         fn = _kernels.get("camera_pair_blocks")
         if fn is None:
             _announce_compile("_compile_camera_pair_blocks", "the projective BA's kernel")
             fn = _kernels["camera_pair_blocks"] = _compile_camera_pair_blocks()
-        n_chunks = int(max(1, min(_MAX_CHUNKS, n_pairs // _PAIRS_PER_CHUNK,
-                                  _CHUNK_BUDGET // max(1, q * 144 * 8))))
-        buf = np.zeros((n_chunks, q, 144))
+        n = len(cam_start) - 1
+        # cameras dealt alternately from both ends: a camera's pairs are those to cameras after
+        # it, so the first ones have more (threads take contiguous ranges of this order)
+        cam_order = np.empty(n, np.int64)
+        cam_order[0::2] = np.arange((n + 1) // 2)
+        cam_order[1::2] = np.arange(n - 1, (n + 1) // 2 - 1, -1)
+        acc = np.zeros((q, 144))
         out = np.empty((q, 12, 12))
         fn(np.ascontiguousarray(Qt), np.ascontiguousarray(QhT), np.ascontiguousarray(XXt),
            pair_a.astype(np.int64, copy=False), pair_b.astype(np.int64, copy=False),
            pair_j.astype(np.int64, copy=False), pair_key.astype(np.int64, copy=False),
-           n_chunks, buf, out)
+           cam_start.astype(np.int64, copy=False), cam_order, acc, out)
         return out
     # numpy: one GEMM (9 × p)(p × 16) per camera pair, over the pairs grouped by camera pair
     order = np.argsort(pair_key, kind="stable")
@@ -285,7 +282,7 @@ def linearize_blocks(P: np.ndarray, X: np.ndarray, C: np.ndarray, view: np.ndarr
         _announce_compile("_compile_linearize_blocks", "the projective BA's linearisation")
         fn = _kernels["linearize_blocks"] = _compile_linearize_blocks()
     n, m, k = len(P), len(X), len(view)
-    n_chunks = int(max(1, min(_MAX_CHUNKS, k // _PAIRS_PER_CHUNK)))
+    n_chunks = int(max(1, min(_MAX_CHUNKS, k // _OBS_PER_CHUNK)))
     V = np.empty((m, 3, 3))
     g_p = np.empty((m, 3))
     Qh = np.empty((k, 3, 3))
@@ -376,7 +373,7 @@ def schur_reduce(Qh: np.ndarray, Vinv: np.ndarray, g_p: np.ndarray, X: np.ndarra
         return None
     fn, _ = _schur_kernels()
     k = len(view)
-    n_chunks = int(max(1, min(_MAX_CHUNKS, k // _PAIRS_PER_CHUNK)))
+    n_chunks = int(max(1, min(_MAX_CHUNKS, k // _OBS_PER_CHUNK)))
     Qt = np.empty((k, 3, 3))
     h_buf = np.zeros((n_chunks, n_views, 12))
     fn(np.ascontiguousarray(Qh), np.ascontiguousarray(Vinv), np.ascontiguousarray(g_p),

@@ -533,8 +533,9 @@ def check_principal_points(rec: pycolmap.Reconstruction, camera_ids: Sequence[in
     Returns None when there is nothing to test, else ``{"free", "significant",
     "within_limit", "statistic", "threshold", "shift_px" {camera_id: px}, "principal_point"
     {camera_id: (x, y)}, "camera_params" {camera_id: (p,) all its parameters},
-    "initial_cost", "final_cost" (C0, C1), "seconds", "reconstruction"`` (the copy after the
-    second BA: a start for the refinement)``}``.
+    "initial_cost", "final_cost" (C0, C1), "rechecked" (a third BA, fixed again from the free
+    optimum, gave C0: done when the first two say "free"), "seconds", "reconstruction"`` (the
+    copy after the second BA: a start for the refinement)``}``.
     """
     # scipy.special, not scipy.stats: the same quantile (chdtri = chi2.isf) without the 1 s
     # import of scipy.stats, a fifth of a small scene's run
@@ -569,6 +570,21 @@ def check_principal_points(rec: pycolmap.Reconstruction, camera_ids: Sequence[in
     c0, c1, m = free["initial_cost"], free["final_cost"], free["num_residuals"]
     statistic = float(m * (c0 - c1) / c0) if c0 > 0 else 0.0
     threshold = float(chdtri(2 * len(camera_ids), o.principal_point_significance))
+    recheck = None
+    if statistic > threshold:
+        # The ratio holds for two optima.  A fixed BA that stopped on a slow slope (Ceres'
+        # relative tolerance, met in a long valley — a far upgrade of nearly parallel views)
+        # leaves cost that the free BA then removes with the rest of the valley, principal
+        # point or not: the 98-image survey (true principal point at the centre) freed it
+        # 11 px off, and its rotations came out 3x worse.  So fix it again from the free
+        # optimum, the principal point put back, and compare with the lower of the two.
+        again = pycolmap.Reconstruction(rec)
+        for c in camera_ids:
+            again.cameras[c].principal_point_x, again.cameras[c].principal_point_y = pp0[c]
+        recheck = bundle_adjust(again, converged)
+        if recheck["usable"] and np.isfinite(recheck["final_cost"]):
+            c0 = min(c0, recheck["final_cost"])
+            statistic = float(m * (c0 - c1) / c0) if c0 > 0 else 0.0
     shift = {c: float(np.linalg.norm(pp(c) - pp0[c])) for c in camera_ids}
     within = bool(fixed["usable"] and free["usable"]) and all(
         np.isfinite(s) and s <= o.max_principal_point_shift *
@@ -578,8 +594,8 @@ def check_principal_points(rec: pycolmap.Reconstruction, camera_ids: Sequence[in
                 statistic=statistic, threshold=threshold, shift_px=shift,
                 principal_point={c: tuple(pp(c)) for c in camera_ids},
                 camera_params={c: np.array(rec.cameras[c].params) for c in camera_ids},
-                initial_cost=c0, final_cost=c1, seconds=time.perf_counter() - t0,
-                reconstruction=rec)
+                initial_cost=c0, final_cost=c1, rechecked=recheck is not None,
+                seconds=time.perf_counter() - t0, reconstruction=rec)
 
 
 def metric_refinement(rec: pycolmap.Reconstruction, options: MetricBAOptions | None = None,

@@ -235,10 +235,11 @@ class _Structure:
     tracks: np.ndarray  # (m,) global index of each local track
     A_view: scipy.sparse.csr_matrix  # (n, k) indicator
     A_track: scipy.sparse.csr_matrix  # (m, k) indicator
-    pair_a: np.ndarray  # (p,) observation a of each pair, pairs in track order
+    pair_a: np.ndarray  # (p,) observation a of each pair, sorted by view[a], then by track
     pair_b: np.ndarray  # (p,)
     pair_j: np.ndarray  # (p,) local track of the pair
     pair_key: np.ndarray  # (p,) camera pair of each pair, in [0, q)
+    pair_cam_start: np.ndarray  # (n+1,) pair range of each camera (of a)
     key_i: np.ndarray  # (q,) camera i ≤ k of each camera pair
     key_k: np.ndarray  # (q,)
     delta: float | np.ndarray  # Huber δ, scalar or (k,)
@@ -296,12 +297,14 @@ def _build_structure(
     dup = (pa != pb) & (view[pa] == view[pb])
     if np.any(dup):
         pa, pb = np.r_[pa, pb[dup]], np.r_[pb, pa[dup]]
-    # Pairs stay in track order (what camera_pair_blocks reads stays local); the camera pair
-    # (key) of each is an index into the sorted distinct keys.
-    order = np.argsort(pa, kind="stable")
+    # Pairs sorted by the camera of a, then in track order (camera_pair_blocks: each camera
+    # sums its own pairs, reading nearly in sequence); the camera pair (key) of each is an
+    # index into the sorted distinct keys.
+    order = np.lexsort((pa, view[pa]))
     pa, pb = pa[order], pb[order]
     key = view[pa].astype(np.int64) * n_views + view[pb]
     ukey, pair_key = np.unique(key, return_inverse=True)
+    cam_start = np.searchsorted(view[pa], np.arange(n_views + 1))
     return _Structure(
         n_views=n_views,
         sel=sel,
@@ -315,6 +318,7 @@ def _build_structure(
         pair_b=pb,
         pair_j=track[pa],
         pair_key=pair_key.astype(np.intp),
+        pair_cam_start=cam_start,
         key_i=(ukey // n_views).astype(np.intp),
         key_k=(ukey % n_views).astype(np.intp),
         delta=_obs_delta(huber_delta, view),
@@ -485,7 +489,7 @@ def _solve(lin: _Linearization, P: np.ndarray, X: np.ndarray, st: _Structure, la
         h = st.A_view @ (z[:, :, None] * Xg[:, None, :]).reshape(-1, 12)
     # Per camera pair (i, k): Σ_pairs M_ab ⊗ X_jX_jᵀ with M_ab = Q̂_a V⁻¹ Q̂_bᵀ (3×3).
     R12 = camera_pair_blocks(Qt, lin.QhT, lin.XXt, st.pair_a, st.pair_b, st.pair_j,
-                             st.pair_key, len(st.key_i))
+                             st.pair_key, len(st.key_i), st.pair_cam_start)
 
     # Reduced camera system blocks: diagonal U_i + λD_i + c_i p_ipᵢᵀ − R_ii, off-diagonal −R_ik.
     diag = st.key_i == st.key_k
