@@ -4,14 +4,18 @@ Why numba: the projective BA's reduced camera system is a sum over every pair of
 one track (about a million at 200 images), grouped by camera pair.  numpy does each group with
 one GEMM, but at thousands of camera pairs the Python loop over groups, the gathers and the
 temporaries cost more than the arithmetic (0.5-0.8 s an iteration at 200 images).  The kernel
-below does the same sums in one compiled pass, camera pairs spread over threads, with no
-temporaries.  numba installs from PyPI wheels (Linux, macOS, Windows; CPython 3.10-3.13), so the
-README's one command still needs no compiler; it is imported lazily and every kernel has the
-numpy path as a fallback (``GPSFM_NO_NUMBA=1`` forces it; the tests compare the two).
+below does the same sums in one compiled pass, cameras spread over threads, with no
+temporaries; the linearisation, the Schur right-hand side and the back-substitution are
+compiled passes over the observations too (the whole BA 2-2.8x faster than with the sums
+alone on the paper's datasets, docs/scale.md).  numba installs from PyPI wheels (Linux,
+macOS, Windows; CPython 3.10-3.13), so the README's one command still needs no compiler; it
+is imported lazily and every kernel has the numpy path as a fallback (``GPSFM_NO_NUMBA=1``
+forces it; the tests compare the two).
 
-Threads: :func:`set_num_threads` (the mapper's ``--num_threads``) sets numba's pool; kernels
-take the camera pairs in parallel chunks (``prange``), each writing its own output rows, so
-the result does not depend on the thread count.
+Threads: :func:`set_num_threads` (the mapper's ``--num_threads``) sets numba's pool; the
+camera-pair kernel gives each camera its own output rows, and the observation passes split the
+tracks into a fixed number of chunks whose per-camera sums are added in chunk order, so no
+result depends on the thread count (tested bit for bit).
 
 EFNS (:mod:`.efns`, whose docstring has the profile): the batched numpy route stacks ξ* and
 the four Jacobian columns of every point into Z (K, 5N, 9) and pays, per EFNS iteration of a
