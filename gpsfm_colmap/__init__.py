@@ -12,6 +12,7 @@ Public API (imported lazily, so ``import gpsfm_colmap`` stays cheap):
 from __future__ import annotations
 
 import importlib
+import zlib  # noqa: F401  (before pycolmap, whose bundled zlib breaks a later one: kernels.py)
 
 __version__ = "0.1.0"
 

@@ -460,3 +460,21 @@ def test_a_first_compile_is_announced(tmp_path, monkeypatch, caplog):
     with caplog.at_level(logging.INFO, logger="gpsfm_colmap"):
         kernels._announce_compile("_compile_no_such_kernel", "a kernel")
     assert "compiling" not in caplog.text
+
+
+@pytest.mark.parametrize("first", ["gpsfm_colmap", "pycolmap"])
+def test_numba_is_not_used_where_pycolmap_broke_zlib(first):
+    """pycolmap's wheels break a zlib module imported after them, and numba compresses its
+    kernels' names with zlib: after ``import pycolmap`` first the kernels are not used (a
+    warning; numpy), after ``import gpsfm_colmap`` first they are.  In a child process."""
+    import subprocess
+    import sys
+
+    code = (f"import {first}, gpsfm_colmap, pycolmap\n"
+            "from gpsfm_colmap.estimators import kernels\n"
+            "print(kernels.zlib_after_pycolmap(), kernels.available())\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120, check=True)
+    broken = first == "pycolmap"
+    assert out.stdout.split() == [str(broken), str(not broken)]
+    assert ("numpy routes are used" in out.stderr) == broken

@@ -41,20 +41,47 @@ import numpy as np
 
 from ..log import logger
 
-__all__ = ["available", "set_num_threads", "get_num_threads", "camera_pair_blocks",
-           "linearize_blocks", "schur_reduce", "schur_back_substitute",
+__all__ = ["available", "zlib_after_pycolmap", "set_num_threads", "get_num_threads",
+           "camera_pair_blocks", "linearize_blocks", "schur_reduce", "schur_back_substitute",
            "efns_prepare", "efns_outputs", "efns_solve", "efns_fields"]
 
 _numba = None
 _kernels: dict = {}
 
 
+def zlib_after_pycolmap() -> bool:
+    """True when Python's ``zlib`` module was first imported after pycolmap's extension.
+
+    pycolmap's 4.2 Linux wheels carry their own zlib, and a ``zlib`` module loaded after them
+    frees memory it does not own: ``import pycolmap, zlib; zlib.compressobj()...flush()``
+    aborts the process ("double free or corruption").  numba compresses every function's
+    mangled name with ``zlib`` when it compiles or looks up a kernel, so in such a process
+    the first kernel call can abort it.  ``gpsfm_colmap/__init__.py`` imports ``zlib`` first,
+    so only a script that imports pycolmap before gpsfm_colmap (and zlib) meets this; the
+    order of ``sys.modules`` (insertion order) tells.
+    """
+    import sys
+
+    names = list(sys.modules)
+    if "pycolmap._core" not in sys.modules:
+        return False
+    return "zlib" not in sys.modules or names.index("zlib") > names.index("pycolmap._core")
+
+
 def available() -> bool:
-    """True when numba imports (and ``GPSFM_NO_NUMBA`` is not set)."""
+    """True when numba imports (and ``GPSFM_NO_NUMBA`` is not set), and calling it cannot
+    abort the process (:func:`zlib_after_pycolmap`)."""
     global _numba
     if os.environ.get("GPSFM_NO_NUMBA"):
         return False
     if _numba is None:
+        if zlib_after_pycolmap():
+            logger.warning(
+                "pycolmap was imported before gpsfm_colmap (and Python's zlib), which makes "
+                "numba's compiled kernels unsafe in this process (pycolmap's bundled zlib); "
+                "the slower numpy routes are used.  Import gpsfm_colmap first to avoid this.")
+            _numba = False
+            return False
         try:
             import numba
 
