@@ -478,3 +478,21 @@ def test_numba_is_not_used_where_pycolmap_broke_zlib(first):
     broken = first == "pycolmap"
     assert out.stdout.split() == [str(broken), str(not broken)]
     assert ("numpy routes are used" in out.stderr) == broken
+
+
+@pytest.mark.parametrize("user", [None, "ACTIVE"])
+def test_openmp_threads_wait_passively_unless_the_user_says(user):
+    """numba's OpenMP threads spinning after a kernel slowed the next BLAS factorization
+    (docs/scale.md): passive waiting is set before numba loads, a user's setting is kept."""
+    import os
+    import subprocess
+    import sys
+
+    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    if user:
+        env["OMP_WAIT_POLICY"] = user
+    code = ("import os\nfrom gpsfm_colmap.estimators import kernels\nkernels.available()\n"
+            "print(os.environ.get('OMP_WAIT_POLICY'))\n")
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120, check=True, env=env)
+    assert out.stdout.strip() == (user or "PASSIVE")

@@ -82,6 +82,10 @@ def available() -> bool:
                 "the slower numpy routes are used.  Import gpsfm_colmap first to avoid this.")
             _numba = False
             return False
+        # numba's OpenMP threads spin after each parallel region, against the BLAS threads of
+        # the next factorization (the 98-image survey's BA: linearisation + Cholesky 51 ms,
+        # 38 ms passive); a user's own setting is kept
+        os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
         try:
             import numba
 
