@@ -144,7 +144,8 @@ def test_a_fixed_bundle_adjustment_stopped_early_does_not_free_it(tmp_path, monk
     """The ratio needs two optima: when the fixed BA stops short of its own (here cut to two
     iterations; in practice Ceres' relative tolerance in a long valley), the free BA removes
     the rest, principal point or not.  A third BA, fixed again from the free optimum, gives
-    the fixed optimum: a centred principal point stays; an off-centre one is still found."""
+    the fixed optimum: a centred principal point stays.  (An off-centre one still freed after
+    the re-check: test_an_off_centre_principal_point_is_found and the Herz-Jesus test.)"""
     from gpsfm_colmap.estimators import metric_ba
 
     real = metric_ba.bundle_adjust

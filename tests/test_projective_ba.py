@@ -401,13 +401,19 @@ def test_compiled_camera_blocks_match_numpy(monkeypatch):
 
 def test_compiled_linearization_matches_numpy_in_chunks(monkeypatch):
     """The compiled linearisation and camera-pair sums, split into several chunks, equal the
-    numpy route, and are the same bits with one thread and with two."""
+    numpy route, and are the same bits with one thread and with two; tracks with two
+    observations in one image (their pairs both ways) included."""
     from gpsfm_colmap.estimators import kernels
 
     if not kernels.available():
         pytest.skip("numba is not installed")
+    if kernels._numba.config.NUMBA_NUM_THREADS < 2:
+        pytest.skip("numba has one thread here: one thread against two tells nothing")
     P, X, view, track, xy, _, _ = _scene(n=8, m=120, sigma=1e-2, seed=5)
     P, X = _perturb(P, X, 0.01)
+    dup = np.arange(0, len(view), 7)  # a second observation in the same image, 0.5 px off
+    view, track = np.r_[view, view[dup]], np.r_[track, track[dup]]
+    xy = np.r_[xy, xy[dup] + 0.5 * np.abs(xy[dup]).mean() / 500.0]
     n = len(P)
     Pn = normalize_rows(P.reshape(n, 12)).reshape(n, 3, 4)
     Xn = normalize_rows(X)
@@ -467,14 +473,21 @@ def test_numba_is_not_used_where_pycolmap_broke_zlib(first):
     """pycolmap's wheels break a zlib module imported after them, and numba compresses its
     kernels' names with zlib: after ``import pycolmap`` first the kernels are not used (a
     warning; numpy), after ``import gpsfm_colmap`` first they are.  In a child process."""
+    import os
     import subprocess
     import sys
 
+    from gpsfm_colmap.estimators import kernels
+
+    if not kernels.available():
+        pytest.skip("numba is not installed (or GPSFM_NO_NUMBA is set)")
     code = (f"import {first}, gpsfm_colmap, pycolmap\n"
             "from gpsfm_colmap.estimators import kernels\n"
             "print(kernels.zlib_after_pycolmap(), kernels.available())\n")
+    # (no coverage hooks in the child: they would import zlib before anything else)
+    env = {k: v for k, v in os.environ.items() if not k.startswith("COV_")}
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         timeout=120, check=True)
+                         timeout=120, check=True, env=env)
     broken = first == "pycolmap"
     assert out.stdout.split() == [str(broken), str(not broken)]
     assert ("numpy routes are used" in out.stderr) == broken
@@ -488,6 +501,10 @@ def test_openmp_threads_wait_passively_unless_the_user_says(user):
     import subprocess
     import sys
 
+    from gpsfm_colmap.estimators import kernels
+
+    if not kernels.available():
+        pytest.skip("numba is not installed (or GPSFM_NO_NUMBA is set)")
     env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
     if user:
         env["OMP_WAIT_POLICY"] = user

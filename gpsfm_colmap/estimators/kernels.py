@@ -84,7 +84,8 @@ def available() -> bool:
             return False
         # numba's OpenMP threads spin after each parallel region, against the BLAS threads of
         # the next factorization (the 98-image survey's BA: linearisation + Cholesky 51 ms,
-        # 38 ms passive); a user's own setting is kept
+        # 38 ms passive); a user's own setting is kept.  (Process-wide: an OpenMP runtime
+        # loaded later — pycolmap's, imported after this — waits passively too.)
         os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
         try:
             import numba
@@ -172,7 +173,8 @@ _OBS_PER_CHUNK = 20_000
 
 def camera_pair_blocks(Qt: np.ndarray, QhT: np.ndarray, XXt: np.ndarray, pair_a: np.ndarray,
                        pair_b: np.ndarray, pair_j: np.ndarray, pair_key: np.ndarray, q: int,
-                       cam_start: np.ndarray) -> np.ndarray:
+                       cam_start: np.ndarray, key_order: np.ndarray | None = None
+                       ) -> np.ndarray:
     """Σ over the observation pairs of each camera pair of (Q̂_a V⁻¹ Q̂_bᵀ) ⊗ (X_j X_jᵀ).
 
     Args:
@@ -180,7 +182,9 @@ def camera_pair_blocks(Qt: np.ndarray, QhT: np.ndarray, XXt: np.ndarray, pair_a:
         XXt: (m, 16) X_j X_jᵀ per point (row-major 4×4).
         pair_a, pair_b, pair_j: (p,) the observations and the point of each pair, sorted by
             the camera of a, then in track order; pair_key: (p,) the camera pair of each, in
-            [0, q); cam_start: (n+1,) the pair range of each camera (of a).
+            [0, q); cam_start: (n+1,) the pair range of each camera (of a); key_order:
+            (p,) the pairs sorted by pair_key (stable), for the numpy route (computed here
+            when not given: pass it to sort once per problem, not per call).
 
     Returns:
         (q, 12, 12) blocks, rows and columns ordered as vec(P) row-major (3 rows × 4).
@@ -210,7 +214,7 @@ def camera_pair_blocks(Qt: np.ndarray, QhT: np.ndarray, XXt: np.ndarray, pair_a:
            cam_start.astype(np.int64, copy=False), cam_order, acc, out)
         return out
     # numpy: one GEMM (9 × p)(p × 16) per camera pair, over the pairs grouped by camera pair
-    order = np.argsort(pair_key, kind="stable")
+    order = np.argsort(pair_key, kind="stable") if key_order is None else key_order
     key_start = np.searchsorted(pair_key[order], np.arange(q + 1))
     pa, pb, pj = pair_a[order], pair_b[order], pair_j[order]
     R = np.zeros((q, 9, 16))

@@ -581,10 +581,12 @@ def check_principal_points(rec: pycolmap.Reconstruction, camera_ids: Sequence[in
         again = pycolmap.Reconstruction(rec)
         for c in camera_ids:
             again.cameras[c].principal_point_x, again.cameras[c].principal_point_y = pp0[c]
-        recheck = bundle_adjust(again, converged)
+        recheck = bundle_adjust(again, converged, constant_camera_ids=others)
         if recheck["usable"] and np.isfinite(recheck["final_cost"]):
             c0 = min(c0, recheck["final_cost"])
-            statistic = float(m * (c0 - c1) / c0) if c0 > 0 else 0.0
+            # (≥ 0: a fixed model is a special case of the free one, but the free BA too
+            # may stop short of its optimum)
+            statistic = max(0.0, float(m * (c0 - c1) / c0)) if c0 > 0 else 0.0
     shift = {c: float(np.linalg.norm(pp(c) - pp0[c])) for c in camera_ids}
     within = bool(fixed["usable"] and free["usable"]) and all(
         np.isfinite(s) and s <= o.max_principal_point_shift *

@@ -68,6 +68,7 @@ import scipy.sparse
 import scipy.sparse.linalg
 
 from ..log import Ticker, logger
+from .kernels import available as kernels_available
 from .kernels import (
     camera_pair_blocks,
     get_num_threads,
@@ -246,6 +247,8 @@ class _Structure:
     track_start: np.ndarray  # (m,) first observation of each track (observations sorted by track)
     view_order: np.ndarray  # (k,) observations in view order
     view_start: np.ndarray  # (n+1,) ranges of view_order per view
+    #: (p,) pairs sorted by camera pair, for the numpy route only (sorted on first use)
+    pair_key_order: np.ndarray | None = None
 
 
 def _obs_delta(huber_delta: float | np.ndarray, view: np.ndarray) -> float | np.ndarray:
@@ -488,8 +491,11 @@ def _solve(lin: _Linearization, P: np.ndarray, X: np.ndarray, st: _Structure, la
         Xg = np.take(X, track, axis=0)
         h = st.A_view @ (z[:, :, None] * Xg[:, None, :]).reshape(-1, 12)
     # Per camera pair (i, k): Σ_pairs M_ab ⊗ X_jX_jᵀ with M_ab = Q̂_a V⁻¹ Q̂_bᵀ (3×3).
+    if not kernels_available() and st.pair_key_order is None:
+        st.pair_key_order = np.argsort(st.pair_key, kind="stable")
     R12 = camera_pair_blocks(Qt, lin.QhT, lin.XXt, st.pair_a, st.pair_b, st.pair_j,
-                             st.pair_key, len(st.key_i), st.pair_cam_start)
+                             st.pair_key, len(st.key_i), st.pair_cam_start,
+                             st.pair_key_order)
 
     # Reduced camera system blocks: diagonal U_i + λD_i + c_i p_ipᵢᵀ − R_ii, off-diagonal −R_ik.
     diag = st.key_i == st.key_k
