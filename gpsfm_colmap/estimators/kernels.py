@@ -112,6 +112,16 @@ def _announce_compile(stem: str, what: str) -> None:
                     "runs load them from numba's cache)", what)
 
 
+def _kernel(name: str, compile_fn, what: str):
+    """The compiled kernel(s) ``name``, compiled (or loaded from numba's cache) on first use;
+    a compile from scratch is announced (``what``)."""
+    fn = _kernels.get(name)
+    if fn is None:
+        _announce_compile(compile_fn.__name__, what)
+        fn = _kernels[name] = compile_fn()
+    return fn
+
+
 def set_num_threads(n: int) -> int:
     """Threads of the compiled kernels: ``n`` > 0, or all cores for n ≤ 0; returns the count."""
     count = os.cpu_count() or 1
@@ -196,10 +206,8 @@ def camera_pair_blocks(Qt: np.ndarray, QhT: np.ndarray, XXt: np.ndarray, pair_a:
     pairs, 630 camera pairs: 138 → 51 ms with two threads).
     """
     if available():
-        fn = _kernels.get("camera_pair_blocks")
-        if fn is None:
-            _announce_compile("_compile_camera_pair_blocks", "the projective BA's kernel")
-            fn = _kernels["camera_pair_blocks"] = _compile_camera_pair_blocks()
+        fn = _kernel("camera_pair_blocks", _compile_camera_pair_blocks,
+                     "the projective BA's kernel")
         n = len(cam_start) - 1
         # cameras dealt alternately from both ends: a camera's pairs are those to cameras after
         # it, so the first ones have more (threads take contiguous ranges of this order)
@@ -316,10 +324,8 @@ def linearize_blocks(P: np.ndarray, X: np.ndarray, C: np.ndarray, view: np.ndarr
     """
     if not available():
         return None
-    fn = _kernels.get("linearize_blocks")
-    if fn is None:
-        _announce_compile("_compile_linearize_blocks", "the projective BA's linearisation")
-        fn = _kernels["linearize_blocks"] = _compile_linearize_blocks()
+    fn = _kernel("linearize_blocks", _compile_linearize_blocks,
+                 "the projective BA's linearisation")
     n, m, k = len(P), len(X), len(view)
     n_chunks = int(max(1, min(_MAX_CHUNKS, k // _OBS_PER_CHUNK)))
     V = np.empty((m, 3, 3))
@@ -395,11 +401,7 @@ def _compile_schur_terms():
 
 
 def _schur_kernels():
-    fns = _kernels.get("schur_terms")
-    if fns is None:
-        _announce_compile("_compile_schur_terms", "the projective BA's Schur terms")
-        fns = _kernels["schur_terms"] = _compile_schur_terms()
-    return fns
+    return _kernel("schur_terms", _compile_schur_terms, "the projective BA's Schur terms")
 
 
 def schur_reduce(Qh: np.ndarray, Vinv: np.ndarray, g_p: np.ndarray, X: np.ndarray,
@@ -1283,11 +1285,7 @@ def _compile_efns():
 
 
 def _efns_kernels():
-    fns = _kernels.get("efns")
-    if fns is None:
-        _announce_compile("_compile_efns", "the EFNS kernels")
-        fns = _kernels["efns"] = _compile_efns()
-    return fns
+    return _kernel("efns", _compile_efns, "the EFNS kernels")
 
 
 def efns_prepare(x1: np.ndarray, x2: np.ndarray, start: np.ndarray, G: np.ndarray,
