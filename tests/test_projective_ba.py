@@ -379,7 +379,7 @@ def test_compiled_camera_blocks_match_numpy(monkeypatch):
     Vinv = pba._inv_sym3(lin.V)
     Qt = np.matmul(lin.Qh, Vinv[st.track])
     args = (Qt, lin.QhT, lin.XXt, st.pair_a, st.pair_b, st.pair_j, st.pair_key, len(st.key_i),
-            st.pair_cam_start)
+            st.pair_cam_start, st.key_cam_start)
     compiled = kernels.camera_pair_blocks(*args)
     monkeypatch.setenv("GPSFM_NO_NUMBA", "1")
     reference = kernels.camera_pair_blocks(*args)
@@ -428,7 +428,8 @@ def test_compiled_linearization_matches_numpy_in_chunks(monkeypatch):
         Qt = np.matmul(lin.Qh, pba._inv_sym3(lin.V)[st.track])
         runs.append((lin, kernels.camera_pair_blocks(Qt, lin.QhT, lin.XXt, st.pair_a,
                                                      st.pair_b, st.pair_j, st.pair_key,
-                                                     len(st.key_i), st.pair_cam_start),
+                                                     len(st.key_i), st.pair_cam_start,
+                                                     st.key_cam_start),
                      pba._solve(lin, Pn, Xl, st, 1e-3, opts)))
     kernels.set_num_threads(-1)
     monkeypatch.setenv("GPSFM_NO_NUMBA", "1")
@@ -436,7 +437,7 @@ def test_compiled_linearization_matches_numpy_in_chunks(monkeypatch):
     Qt = np.matmul(ref.Qh, pba._inv_sym3(ref.V)[st.track])
     ref_blocks = kernels.camera_pair_blocks(Qt, ref.QhT, ref.XXt, st.pair_a, st.pair_b,
                                             st.pair_j, st.pair_key, len(st.key_i),
-                                            st.pair_cam_start)
+                                            st.pair_cam_start, st.key_cam_start)
     for name in ("V", "g_p", "Qh", "U", "g_c", "c"):
         a, b = getattr(runs[0][0], name), getattr(ref, name)
         np.testing.assert_allclose(a, b, rtol=1e-10, atol=1e-12 * np.abs(b).max(), err_msg=name)

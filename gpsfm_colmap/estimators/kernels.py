@@ -140,20 +140,24 @@ def _compile_camera_pair_blocks():
     nb = _numba
 
     @nb.njit(parallel=True, cache=True, nogil=True, fastmath={"contract"})
-    def kernel(Qt, QhT, XXt, pair_a, pair_b, pair_j, pair_key, cam_start, cam_order, acc,
-               out):  # pragma: no cover
+    def kernel(Qt, QhT, XXt, pair_a, pair_b, pair_j, pair_key, cam_start, cam_key_start,
+               cam_order, out):  # pragma: no cover
         # Each camera i sums the pairs whose first observation is in it (their camera pairs
-        # (i, k) are its own rows of the output: no two threads write the same block, and the
-        # order of the sums is fixed, whatever the thread count); its pairs are in track
-        # order, so what one pair reads lies just after what the last one read.
+        # (i, k) are its own rows of the output, keys cam_key_start[i]..: no two threads
+        # write the same block, and the order of the sums is fixed, whatever the thread
+        # count); its pairs are in track order, so what one pair reads lies just after what
+        # the last one read.  The sums go to a buffer of the camera's own blocks (9 × 16,
+        # contiguous: vectorised), then into the output's layout.
         n = cam_start.shape[0] - 1
         for u in nb.prange(n):
             i = cam_order[u]
+            k0 = cam_key_start[i]
+            acc = np.zeros((cam_key_start[i + 1] - k0, 144))
             for p in range(cam_start[i], cam_start[i + 1]):
                 a = pair_a[p]
                 b = pair_b[p]
                 j = pair_j[p]
-                row = acc[pair_key[p]]
+                row = acc[pair_key[p] - k0]
                 for r in range(3):
                     q0 = Qt[a, r, 0]
                     q1 = Qt[a, r, 1]
@@ -161,15 +165,16 @@ def _compile_camera_pair_blocks():
                     for cc in range(3):
                         m = q0 * QhT[b, 0, cc] + q1 * QhT[b, 1, cc] + q2 * QhT[b, 2, cc]
                         base = 16 * (3 * r + cc)
-                        for uv in range(16):  # contiguous: vectorised
+                        for uv in range(16):
                             row[base + uv] += m * XXt[j, uv]
-        # (9 = r c, 16 = u v) -> rows 4 r + u, columns 4 c + v of vec(P) row-major
-        for t in nb.prange(out.shape[0]):
-            for r in range(3):
-                for cc in range(3):
-                    for u in range(4):
-                        for v in range(4):
-                            out[t, 4 * r + u, 4 * cc + v] = acc[t, 16 * (3 * r + cc) + 4 * u + v]
+            # (9 = r c, 16 = u v) -> rows 4 r + u, columns 4 c + v of vec(P) row-major
+            for t in range(acc.shape[0]):
+                for r in range(3):
+                    for cc in range(3):
+                        for uu in range(4):
+                            for v in range(4):
+                                out[k0 + t, 4 * r + uu, 4 * cc + v] = \
+                                    acc[t, 16 * (3 * r + cc) + 4 * uu + v]
 
     return kernel
 
@@ -183,8 +188,8 @@ _OBS_PER_CHUNK = 20_000
 
 def camera_pair_blocks(Qt: np.ndarray, QhT: np.ndarray, XXt: np.ndarray, pair_a: np.ndarray,
                        pair_b: np.ndarray, pair_j: np.ndarray, pair_key: np.ndarray, q: int,
-                       cam_start: np.ndarray, key_order: np.ndarray | None = None
-                       ) -> np.ndarray:
+                       cam_start: np.ndarray, cam_key_start: np.ndarray,
+                       key_order: np.ndarray | None = None) -> np.ndarray:
     """Σ over the observation pairs of each camera pair of (Q̂_a V⁻¹ Q̂_bᵀ) ⊗ (X_j X_jᵀ).
 
     Args:
@@ -192,7 +197,9 @@ def camera_pair_blocks(Qt: np.ndarray, QhT: np.ndarray, XXt: np.ndarray, pair_a:
         XXt: (m, 16) X_j X_jᵀ per point (row-major 4×4).
         pair_a, pair_b, pair_j: (p,) the observations and the point of each pair, sorted by
             the camera of a, then in track order; pair_key: (p,) the camera pair of each, in
-            [0, q); cam_start: (n+1,) the pair range of each camera (of a); key_order:
+            [0, q), camera pairs sorted (i, k) with i the camera of a; cam_start: (n+1,)
+            the pair range of each camera (of a); cam_key_start: (n+1,) the range of camera
+            pairs (i, ·) of each camera i; key_order:
             (p,) the pairs sorted by pair_key (stable), for the numpy route (computed here
             when not given: pass it to sort once per problem, not per call).
 
@@ -214,12 +221,12 @@ def camera_pair_blocks(Qt: np.ndarray, QhT: np.ndarray, XXt: np.ndarray, pair_a:
         cam_order = np.empty(n, np.int64)
         cam_order[0::2] = np.arange((n + 1) // 2)
         cam_order[1::2] = np.arange(n - 1, (n + 1) // 2 - 1, -1)
-        acc = np.zeros((q, 144))
-        out = np.empty((q, 12, 12))
+        out = np.zeros((q, 12, 12))
         fn(np.ascontiguousarray(Qt), np.ascontiguousarray(QhT), np.ascontiguousarray(XXt),
            pair_a.astype(np.int64, copy=False), pair_b.astype(np.int64, copy=False),
            pair_j.astype(np.int64, copy=False), pair_key.astype(np.int64, copy=False),
-           cam_start.astype(np.int64, copy=False), cam_order, acc, out)
+           cam_start.astype(np.int64, copy=False), cam_key_start.astype(np.int64, copy=False),
+           cam_order, out)
         return out
     # numpy: one GEMM (9 × p)(p × 16) per camera pair, over the pairs grouped by camera pair
     order = np.argsort(pair_key, kind="stable") if key_order is None else key_order

@@ -241,6 +241,7 @@ class _Structure:
     pair_j: np.ndarray  # (p,) local track of the pair
     pair_key: np.ndarray  # (p,) camera pair of each pair, in [0, q)
     pair_cam_start: np.ndarray  # (n+1,) pair range of each camera (of a)
+    key_cam_start: np.ndarray  # (n+1,) camera-pair (key) range of each camera i (keys (i, ·))
     key_i: np.ndarray  # (q,) camera i ≤ k of each camera pair
     key_k: np.ndarray  # (q,)
     delta: float | np.ndarray  # Huber δ, scalar or (k,)
@@ -322,6 +323,7 @@ def _build_structure(
         pair_j=track[pa],
         pair_key=pair_key.astype(np.intp),
         pair_cam_start=cam_start,
+        key_cam_start=np.searchsorted(ukey // n_views, np.arange(n_views + 1)),
         key_i=(ukey // n_views).astype(np.intp),
         key_k=(ukey % n_views).astype(np.intp),
         delta=_obs_delta(huber_delta, view),
@@ -495,7 +497,7 @@ def _solve(lin: _Linearization, P: np.ndarray, X: np.ndarray, st: _Structure, la
         st.pair_key_order = np.argsort(st.pair_key, kind="stable")
     R12 = camera_pair_blocks(Qt, lin.QhT, lin.XXt, st.pair_a, st.pair_b, st.pair_j,
                              st.pair_key, len(st.key_i), st.pair_cam_start,
-                             st.pair_key_order)
+                             st.key_cam_start, st.pair_key_order)
 
     # Reduced camera system blocks: diagonal U_i + λD_i + c_i p_ipᵢᵀ − R_ii, off-diagonal −R_ik.
     diag = st.key_i == st.key_k
