@@ -206,7 +206,7 @@ def camera_pair_blocks(Qt: np.ndarray, QhT: np.ndarray, XXt: np.ndarray, pair_a:
     Returns:
         (q, 12, 12) blocks, rows and columns ordered as vec(P) row-major (3 rows × 4).
 
-    The compiled kernel gives each camera its own pairs (their blocks are its rows: no
+    The compiled kernel gives each camera its own pairs (their blocks are its rows: no shared
     buffers, no write conflicts) and walks them in track order, so that what one pair reads
     lies beside what the last one read.  Walking the pairs grouped by camera pair instead (the
     previous kernel) gathered three scattered rows per pair: 2.7× slower on De Guerre (584k
