@@ -1007,8 +1007,10 @@ def principal_point_stage(choice: UpgradeChoice, reg_ids: np.ndarray, data: Data
                        shifts)
     else:
         logger.info("principal points fixed at the image centres: the core tracks do not tell "
-                    "them (likelihood ratio %.3g ≤ %.3g; free: %s)", info["statistic"],
-                    info["threshold"], shifts)
+                    "them (likelihood ratio %.3g ≤ %.3g%s; free: %s)", info["statistic"],
+                    info["threshold"],
+                    ", after a fixed BA from the free optimum" if info["rechecked"] else "",
+                    shifts)
     return info
 
 

@@ -308,7 +308,7 @@ def _build_structure(
     pa, pb = pa[order], pb[order]
     key = view[pa].astype(np.int64) * n_views + view[pb]
     ukey, pair_key = np.unique(key, return_inverse=True)
-    cam_start = np.searchsorted(view[pa], np.arange(n_views + 1))
+    key_i = (ukey // n_views).astype(np.intp)  # sorted: the keys (i, ·) of camera i contiguous
     return _Structure(
         n_views=n_views,
         sel=sel,
@@ -322,9 +322,9 @@ def _build_structure(
         pair_b=pb,
         pair_j=track[pa],
         pair_key=pair_key.astype(np.intp),
-        pair_cam_start=cam_start,
-        key_cam_start=np.searchsorted(ukey // n_views, np.arange(n_views + 1)),
-        key_i=(ukey // n_views).astype(np.intp),
+        pair_cam_start=np.searchsorted(view[pa], np.arange(n_views + 1)),
+        key_cam_start=np.searchsorted(key_i, np.arange(n_views + 1)),
+        key_i=key_i,
         key_k=(ukey % n_views).astype(np.intp),
         delta=_obs_delta(huber_delta, view),
         track_start=starts,
@@ -387,7 +387,7 @@ def _camera_diagonal_blocks(T: np.ndarray) -> np.ndarray:
 
 
 def _linearize_numpy(P, X, C, st: _Structure, Pg, e, r, w, omega):
-    """V, g_p, Q̂, U, g_c of _linearize in numpy (kernels.linearize_blocks compiled)."""
+    """V, g_p, Q̂, T, g_c of _linearize in numpy (kernels.linearize_blocks compiled)."""
     n = st.n_views
     view, track = st.view, st.track
     m = len(X)
@@ -425,12 +425,11 @@ def _linearize_numpy(P, X, C, st: _Structure, Pg, e, r, w, omega):
     for i in range(n):
         if vs[i + 1] > vs[i]:
             np.dot(coef_v[vs[i]:vs[i + 1]].T, XX_v[vs[i]:vs[i + 1]], out=T[i])
-    U = _camera_diagonal_blocks(T.reshape(n, 4, 4, 4))
 
     # Camera gradient: Σ J_Pᵀ ω r = Σ X/w ⊗ ω[r_x, r_y, −(x̂ r_x + ŷ r_y)].
     gr = (omega / w)[:, None] * np.stack([r[:, 0], r[:, 1], -(xh * r[:, 0] + yh * r[:, 1])], axis=1)
     g_c = st.A_view @ (gr[:, :, None] * Xg[:, None, :]).reshape(-1, 12)
-    return V, g_p, Qh, U, g_c
+    return V, g_p, Qh, T, g_c
 
 
 def _linearize(P: np.ndarray, X: np.ndarray, st: _Structure, opts: ProjectiveBAOptions,
@@ -449,11 +448,10 @@ def _linearize(P: np.ndarray, X: np.ndarray, st: _Structure, opts: ProjectiveBAO
     cost = 0.5 * float(rho.sum())
     C = _tangent_bases(X)  # (m, 4, 3)
     blocks = linearize_blocks(P, X, C, view, track, e, r, w, omega, st.track_start)
-    if blocks is not None:
-        V, g_p, Qh, T, g_c = blocks
-        U = _camera_diagonal_blocks(T.reshape(n, 4, 4, 4))
-    else:
-        V, g_p, Qh, U, g_c = _linearize_numpy(P, X, C, st, Pg, e, r, w, omega)
+    if blocks is None:
+        blocks = _linearize_numpy(P, X, C, st, Pg, e, r, w, omega)
+    V, g_p, Qh, T, g_c = blocks
+    U = _camera_diagonal_blocks(T.reshape(n, 4, 4, 4))
     # Scale penalty for the ambient camera parametrisation (see _solve): of the size of U_i.
     p = P.reshape(n, 12)
     c = np.maximum(np.trace(U, axis1=1, axis2=2) / 12.0, opts.min_diagonal)
