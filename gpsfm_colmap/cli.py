@@ -215,6 +215,13 @@ _CLI_OPTIONS: list[tuple[str, str, str]] = [
      "the suspects in the triplet cover and ADMM"),
     ("suspect_weight", "suspect_weight",
      "weight of a suspect pair in the triplet cover and ADMM, times its inlier count"),
+    ("planar_weight", "planar_weight",
+     "weight of a planar(-or-panoramic) pair in the triplet cover and ADMM, times its inliers"),
+    ("leaf_max_num_images", "partition.leaf_max_num_images",
+     "cut a component into overlapping clusters owning at most this many images each, "
+     "reconstructed alone and merged (0: one projective frame)"),
+    ("image_overlap", "partition.image_overlap",
+     "images each cluster shares with its neighbours (the merge aligns by them)"),
     ("remove_suspect_pairs", "remove_suspect_pairs",
      "remove the suspect pairs everywhere (tracks and BA too) instead of down-weighting them"),
     ("verify", "verify",

@@ -200,18 +200,28 @@ def metric_reprojection_errors(rec: Any) -> np.ndarray:
 # (a) ADMM convergence
 
 
+def projective_parts(m: ModelResult) -> list[tuple[Any, np.ndarray]]:
+    """(ProjectiveResult, (n,) its views' image ids) of a model: its own projective
+    reconstruction, or each of a partitioned model's clusters'."""
+    if m.projective is not None:
+        return [(m.projective, np.asarray(m.image_ids, dtype=np.int64))]
+    return [(c.projective, np.asarray(c.image_ids, dtype=np.int64))
+            for c in (m.clusters or []) if c is not None and c.projective is not None]
+
+
 def plot_admm_convergence(result: MapperResult, Figure: Any, path: Path) -> str:
     curves = []
     for k, m in enumerate(result.models):
-        hist = m.projective.admm_history
-        sigma = np.asarray(hist["sigma_ratio"], float)
-        if sigma.size == 0:
-            continue
-        it_sigma = np.asarray(hist["sigma_iteration"], float)
-        primal = np.asarray(hist["primal"], float)
-        dual = np.asarray(hist["dual"], float)
-        it = np.asarray(hist["iteration"], float)
-        curves.append((k, it_sigma, sigma, it, primal, dual))
+        for proj, _ in projective_parts(m):
+            hist = proj.admm_history
+            sigma = np.asarray(hist["sigma_ratio"], float)
+            if sigma.size == 0:
+                continue
+            it_sigma = np.asarray(hist["sigma_iteration"], float)
+            primal = np.asarray(hist["primal"], float)
+            dual = np.asarray(hist["dual"], float)
+            it = np.asarray(hist["iteration"], float)
+            curves.append((k, it_sigma, sigma, it, primal, dual))
     if not curves:
         raise FigureSkipped("no model has an ADMM history (no triplet was optimised)")
 
@@ -277,9 +287,10 @@ def plot_view_graph(result: MapperResult, Figure: Any, path: Path) -> str:
                                      alpha=0.5 if len(pairs) < 500 else 0.2, zorder=1))
     n_triplets = []
     for k, m in enumerate(result.models):
-        trip = np.asarray(m.projective.triplets, dtype=np.int64).reshape(-1, 3)
-        view_ids = np.asarray(m.image_ids, dtype=np.int64)
-        polys = [[pos[int(view_ids[v])] for v in t] for t in trip]
+        polys = []
+        for proj, view_ids in projective_parts(m):
+            trip = np.asarray(proj.triplets, dtype=np.int64).reshape(-1, 3)
+            polys += [[pos[int(view_ids[v])] for v in t] for t in trip]
         if polys:
             colour = _MODEL_COLOURS[k % len(_MODEL_COLOURS)]
             ax.add_collection(PolyCollection(polys, facecolors=colour, edgecolors=colour,
@@ -353,8 +364,9 @@ def plot_view_graph(result: MapperResult, Figure: Any, path: Path) -> str:
 def plot_reprojection_errors(result: MapperResult, Figure: Any, path: Path) -> str:
     proj_err, metric_err = [], []
     for m in result.models:
-        r = np.asarray(m.projective.obs_residual_px, float).ravel()
-        proj_err.append(r[np.isfinite(r)])
+        for proj, _ in projective_parts(m):
+            r = np.asarray(proj.obs_residual_px, float).ravel()
+            proj_err.append(r[np.isfinite(r)])
         metric_err.append(metric_reprojection_errors(m.reconstruction))
     proj = np.concatenate(proj_err) if proj_err else np.zeros(0)
     metric = np.concatenate(metric_err) if metric_err else np.zeros(0)
@@ -732,6 +744,32 @@ def _image_outcome(i: int, stage: VerificationStage) -> str:
     return "; ".join(out) or "kept (supported by its pairs in the final check)"
 
 
+def _clusters_html(m: ModelResult, names: dict[int, str]) -> str:
+    """The paragraph and table of a partitioned model's clusters and their merge."""
+    accepted = {a.cluster: a for a in m.merge.alignments} if m.merge is not None else {}
+    rows = []
+    for k, c in enumerate(m.clusters):
+        a = accepted.get(k)
+        if c is None:
+            state, focal = "no verified model", "–"
+        else:
+            focal = ", ".join(f"{mean_focal_length(cam):.1f}"
+                              for cam in c.reconstruction.cameras.values())
+            state = ("reference frame" if a is not None and a.accepted and a.target < 0 else
+                     f"merged (onto cluster {a.target}; shared cameras {a.rotation_deg:.3f}°, "
+                     f"centres {100 * a.centre_fraction:.2f} % of the extent)"
+                     if a is not None and a.accepted else
+                     f"not merged: {a.why}" if a is not None else "not merged")
+        rows.append([str(k), str(len(c.image_ids)) if c is not None else "–",
+                     str(c.reconstruction.num_reg_images()) if c is not None else "–",
+                     _e(focal), _e(state)])
+    return ("<p>This component was reconstructed as overlapping clusters (each its own "
+            "projective reconstruction, metric upgrade and verification), merged by their "
+            "shared images, then refined and verified as one model:</p>"
+            + _table(["cluster", "images", "registered", "focal length(s) (px)", "merge"],
+                     rows, left=1))
+
+
 def _verification_html(result: MapperResult, k: int, m: ModelResult) -> list[str]:
     """Per model: the verification, the upgrade choice and the self-calibration."""
     names = _names(result)
@@ -816,7 +854,11 @@ def _verification_html(result: MapperResult, k: int, m: ModelResult) -> list[str
                    + "</p>")
         out.append(_table(["candidate", "method", "core observations explained", "share",
                            "chosen"], rows, left=2))
+    if m.clusters is not None:
+        out.append(_clusters_html(m, names))
     sc = m.self_calibration
+    if sc is None:
+        return out
     focal = ", ".join(f"{float(f):.1f}" for f in np.atleast_1d(sc.focal))
     out.append(f"<p>Self-calibration: {_e(sc.method or 'unnamed')}, "
                + ("reliable" if sc.reliable else
@@ -999,6 +1041,10 @@ def log_summary(result: MapperResult, write_unverified: bool = False) -> None:
             status = "not verified (--verify 0)"
         if m.rebuilt_because:
             status += f"; built again from every valid triplet ({m.rebuilt_because})"
+        if m.clusters is not None:
+            merged = len(m.merge.merged_clusters) if m.merge is not None else 0
+            status += (f"; reconstructed as {len(m.clusters)} overlapping clusters, {merged} "
+                       "merged")
         up = m.upgrade
         if up is not None and up.candidates and not m.self_calibration_consistent:
             c = up.candidates[up.chosen]

@@ -18,6 +18,11 @@ the stage sequence; each stage is one call, timed once, with a typed result)::
        -> verification against the verified pairs                processors.verification
        -> final BA, plain least squares (the outliers are gone)  final_bundle_adjustment
        -> metric ambiguity check (collinear centres)             metric_ambiguity
+    -> a component of more than 32 images:                       reconstruct_partitioned
+       overlapping clusters                                      processors.partition
+       -> each cluster as above (one projective reconstruction)  reconstruct_component
+       -> merged by their shared images                          estimators.cluster_merge
+       -> metric refinement of all, verification, final BA
     -> write OUT/0, OUT/1, ... (largest first, each complete or absent; a model that failed
        verification only with write_unverified, and the run exits 3)
 """
@@ -37,6 +42,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import UnverifiedModelError, UserError
+from ..estimators.cluster_merge import ClusterMergeOptions, merge_clusters
 from ..estimators.efns import EFNSOptions, efns_fundamental_batch
 from ..estimators.kernels import available as kernels_available
 from ..estimators.kernels import set_num_threads
@@ -73,6 +79,7 @@ from ..processors.calibration_blocks import (
     largest_consistent_block,
 )
 from ..processors.pair_filter import PairFilterOptions, filter_pairs
+from ..processors.partition import PartitionOptions, needs_partition, partition_view_graph
 from ..processors.verification import VerificationOptions, VerificationResult, verify_model
 from ..processors.view_graph_cleaning import (
     ViewGraphCleaningOptions,
@@ -116,6 +123,13 @@ class MapperOptions:
     #: first attempt (no focal-length guess), in 37 s instead of 99 s for the guesses and the
     #: rebuild from every triplet.
     calibration_blocks: CalibrationBlockOptions = field(default_factory=CalibrationBlockOptions)
+    #: A component of more than ``partition.leaf_max_num_images + partition.image_overlap``
+    #: images is reconstructed as overlapping clusters (processors.partition), each alone,
+    #: merged by their shared images (estimators.cluster_merge), then refined and verified as
+    #: one model (reconstruct_partitioned).  One projective frame of a 198-image aerial survey
+    #: bends until no metric upgrade explains it; clusters of ~50 images do not.
+    partition: PartitionOptions = field(default_factory=PartitionOptions)
+    cluster_merge: ClusterMergeOptions = field(default_factory=ClusterMergeOptions)
     #: Ceres' relative function tolerance 1e-3: on the Strecha scenes the same rotations (to
     #: 1e-4 degrees) and focal lengths (to 1e-4 relative) as 1e-6, in a quarter of the
     #: iterations (the metric BA starts from cameras already refined on the core tracks).
@@ -159,6 +173,17 @@ class MapperOptions:
     #: through (castle-P30: right either way).
     remove_suspect_pairs: bool = False
     suspect_weight: float = 0.01
+    #: Pairs the matcher found planar or planar-or-panoramic (COLMAP's config 4 and 6: a
+    #: homography explains most of the F inliers) get this times their inlier count in the
+    #: triplet cover and ADMM, as the suspects do: such an F is fixed by the matches only up
+    #: to a family ([e']× H for any epipole e'), so the fitted F is noise in those directions
+    #: and the triplets built on it are inconsistent.  The tracks and the BAs keep their
+    #: matches.  Measured with 0.01 (2026-12-20), not better than 1 on the whole: the
+    #: 198-image survey's clusters of 30 images, 8 of 9 right either way; of 52 images, 4 of
+    #: 5 right on the first projective reconstruction with it, 1 to 5 of 5 without, run to
+    #: run; the 50-image survey in one frame failed with it (exit 3) and is right without;
+    #: Strecha unchanged (castle-P30 0.0561° → 0.0560°).
+    planar_weight: float = 1.0
     view_graph_cleaning: ViewGraphCleaningOptions = field(
         default_factory=ViewGraphCleaningOptions)
     #: Check every model against the verified pairs it came from (processors.verification);
@@ -210,6 +235,7 @@ class MapperOptions:
             (self.metric_ba.filter_max_reproj_error > 0,
              "filter_max_reproj_error must be positive"),
             (0 < self.suspect_weight <= 1, "suspect_weight must be in (0, 1]"),
+            (0 < self.planar_weight <= 1, "planar_weight must be in (0, 1]"),
             (self.verification.max_epipolar_error_px > 0,
              "verify_max_epipolar_error must be positive"),
             (0 <= self.metric_ba.filter_min_tri_angle < 90,
@@ -225,6 +251,7 @@ class MapperOptions:
             (self.calibration_blocks.growth > 0, "calibration_blocks.growth must be positive"),
             (0 < self.calibration_blocks.min_fraction <= 1,
              "calibration_blocks.min_fraction must be in (0, 1]"),
+            (not self.partition.validate(), self.partition.validate()),
         ]
         for ok, message in checks:
             if not ok:
@@ -250,6 +277,12 @@ class ModelResult:
     rebuilt_because: str = ""
     #: The principal-point test (``metric_ba.check_principal_points``' info; None: not run).
     principal_points: dict | None = None
+    #: A partitioned component's clusters (reconstruct_partitioned), each a model of its own
+    #: (None where a cluster gave no verified model); ``projective``, ``self_calibration`` and
+    #: ``upgrade`` are then None: each cluster has its own.
+    clusters: list | None = None
+    #: The merge of the clusters (estimators.cluster_merge.MergedClusters).
+    merge: Any = None
     #: Written to / returned by ``reconstruct`` (False: it failed verification and
     #: ``write_unverified`` is off; its images are then in ``MapperResult.unplaced``).
     written: bool = True
@@ -425,6 +458,11 @@ def reconstruct(
         if options.write_projective:
             projective = []
             for m in kept:
+                if m.projective is None:  # a partitioned model: one frame per cluster
+                    logger.warning("write_projective: a model built from clusters has no "
+                                   "single projective frame; no projective_cameras.txt for it")
+                    projective.append({})
+                    continue
                 names = {int(i): result.data.images[int(i)].name for i in m.image_ids}
                 projective.append({names[int(i)]: m.projective.P[v]
                                    for v, i in enumerate(m.image_ids)
@@ -487,8 +525,10 @@ def _run_mapper(database_path: str | os.PathLike, options: MapperOptions) -> Map
             label = f"component {k + 1}/{len(components)}"
             logger.info("%s: %d images", label, comp.size)
             try:                                                    # 5.-9. per component
-                m = reconstruct_component(data, tracks, graph.subgraph(comp), F, options, timer,
-                                          database_copy, down_weighted)
+                run = reconstruct_partitioned if \
+                    needs_partition(comp.size, options.partition) else reconstruct_component
+                m = run(data, tracks, graph.subgraph(comp), F, options, timer, database_copy,
+                        down_weighted)
             except Exception as e:  # one component's failure must not cost the others
                 logger.warning("%s (%d images) failed: %s: %s; no model for it", label,
                                comp.size, type(e).__name__, e,
@@ -659,7 +699,7 @@ def select_components(graph: ViewGraph, data: DatabaseData, options: MapperOptio
 def reconstruct_component(
     data: DatabaseData, tracks: Tracks, graph: ViewGraph, F: dict[int, np.ndarray],
     options: MapperOptions, timer: StageTimer, database_copy: Path | None,
-    down_weighted: frozenset = frozenset(),
+    down_weighted: frozenset = frozenset(), final_ba: bool = True,
 ) -> ModelResult | None:
     """One view-graph component, stage by stage:
 
@@ -688,12 +728,113 @@ def reconstruct_component(
                        "triplet", why)
     if best is None:
         return None
-    with timer("final BA"):
-        final_bundle_adjustment(best.reconstruction,
-                                _with_principal_points(options, best.principal_points).metric_ba)
+    if final_ba:
+        with timer("final BA"):
+            final_bundle_adjustment(
+                best.reconstruction,
+                _with_principal_points(options, best.principal_points).metric_ba)
     if best.reconstruction.num_reg_images() < options.min_model_size:
         return None
     return best
+
+
+def reconstruct_partitioned(
+    data: DatabaseData, tracks: Tracks, graph: ViewGraph, F: dict[int, np.ndarray],
+    options: MapperOptions, timer: StageTimer, database_copy: Path | None,
+    down_weighted: frozenset = frozenset(),
+) -> ModelResult | None:
+    """A component too large for one projective frame, stage by stage:
+
+    partition into overlapping clusters (processors.partition) -> each cluster as a component
+    of its own (reconstruct_component, without its final BA; a cluster whose model fails
+    verification is not used) -> merge by the shared images (estimators.cluster_merge) ->
+    metric refinement of the whole component from the merged cameras (images no merged
+    cluster placed: by absolute pose) -> verification -> final BA.
+    """
+    with timer("partition"):
+        clusters = partition_view_graph(graph, options.partition)
+    logger.info("component of %d images cut into %d clusters of %s images (leaves of at most "
+                "%d, %d shared with the neighbours)", graph.n_images, len(clusters),
+                "/".join(str(c.image_ids.size) for c in clusters),
+                options.partition.leaf_max_num_images, options.partition.image_overlap)
+    # One projective reconstruction per cluster: a cluster that no upgrade explains is not
+    # built again from every triplet (its images are placed by absolute pose on the merged
+    # clusters' points instead, as the metric stage places any image no triplet reached).
+    cluster_options = dataclasses.replace(options, projective_retry=False)
+    pp_test = None
+    models: list[ModelResult | None] = []
+    for k, cluster in enumerate(progress(clusters, "clusters", unit="cluster")):
+        label = f"cluster {k + 1}/{len(clusters)}"
+        logger.info("%s: %d images", label, cluster.image_ids.size)
+        try:
+            m = reconstruct_component(data, tracks, graph.subgraph(cluster.image_ids), F,
+                                      cluster_options, timer, database_copy, down_weighted,
+                                      final_ba=False)
+        except Exception as e:  # one cluster's failure leaves its images to the others
+            logger.warning("%s failed: %s: %s", label, type(e).__name__, e,
+                           exc_info=logger.isEnabledFor(logging.DEBUG))
+            m = None
+        if m is not None and not m.verified:
+            logger.warning("%s: its model failed verification; not merged", label)
+            m = None
+        elif m is None:
+            logger.warning("%s: no model; its images are left to the others' points", label)
+        elif pp_test is None and m.principal_points is not None:
+            # The first cluster's principal-point test decides for the others and the merge
+            # (one test instead of one per cluster: the same cameras).
+            pp_test = m.principal_points
+            cluster_options = _with_principal_points(cluster_options, pp_test) if \
+                pp_test["free"] else dataclasses.replace(cluster_options, metric_ba=(
+                    dataclasses.replace(cluster_options.metric_ba,
+                                        principal_point_min_images=0)))
+        models.append(m)
+    if all(m is None for m in models):
+        return None
+    with timer("cluster merge"):
+        merged = merge_clusters([None if m is None else m.reconstruction for m in models],
+                                [c.leaf for c in clusters], options.cluster_merge)
+    for a in merged.alignments:
+        if not a.accepted:
+            logger.warning("cluster %d/%d not merged: %s", a.cluster + 1, len(clusters), a.why)
+    logger.info("cluster merge: %d of %d clusters in one frame (%d images; the shared cameras "
+                "agree to a median %s deg after the alignments)", len(merged.merged_clusters),
+                len(clusters), merged.image_ids.size,
+                ", ".join(f"{a.rotation_deg:.3f}" for a in merged.alignments
+                          if a.accepted and a.target >= 0) or "-")
+    problem = component_problem(data, tracks, graph, F, options, down_weighted)
+    registered = np.isin(problem.image_ids, merged.image_ids)
+    proj = SimpleNamespace(registered=registered, unplaced={
+        int(v): "in no cluster whose model was merged" for v in np.flatnonzero(~registered)})
+    choice = UpgradeChoice(merged.K, merged.R, merged.t, camera_params=merged.camera_params)
+    # The merged cameras are the clusters' (each refined on its own images, the overlaps
+    # aligned to 0.05–0.4°): the metric BA of all of them runs to Ceres' relative tolerance
+    # of 1e-6, not the 1e-3 that suffices after a BA of the core tracks.
+    options = _with_principal_points(options, pp_test)
+    options = dataclasses.replace(options, metric_ba=dataclasses.replace(
+        options.metric_ba, function_tolerance=min(options.metric_ba.function_tolerance,
+                                                  options.cluster_merge.function_tolerance)))
+    with timer("metric refinement"):
+        try:
+            metric = metric_refinement_stage(problem, proj, choice, data, options,
+                                             database_copy, register_first=True)
+        except ValueError as e:
+            logger.warning("component of %d images: metric refinement of the merged clusters "
+                           "failed (%s)", graph.n_images, e)
+            return None
+    rec = metric.reconstruction
+    check = None
+    if options.verify:
+        with timer("verification"):
+            check = verify_and_repair(rec, graph.pairs, data, problem.image_ids, database_copy,
+                                      metric_refinement_options(options), options)
+    m = ModelResult(rec, problem.image_ids, _unplaced(proj, metric, check, problem.image_ids),
+                    metric=metric, verification=check, principal_points=pp_test,
+                    clusters=models, merge=merged)
+    with timer("final BA"):
+        final_bundle_adjustment(rec, options.metric_ba)
+    if rec.num_reg_images() < options.min_model_size:
+        return None
+    return m
 
 
 def _agreement(m: ModelResult) -> float:
@@ -783,7 +924,8 @@ def component_problem(data: DatabaseData, tracks: Tracks, graph: ViewGraph,
         i, j = index[p.image_id1], index[p.image_id2]
         F_hat[(i, j)] = F[p.pair_id].T
         weights[(i, j)] = float(p.num_inliers) * (
-            options.suspect_weight if (p.image_id1, p.image_id2) in down_weighted else 1.0)
+            options.suspect_weight if (p.image_id1, p.image_id2) in down_weighted else 1.0) * (
+            options.planar_weight if p.config in (4, 6) else 1.0)
     sub = tracks.subset(image_ids.tolist())
     obs_view = np.searchsorted(image_ids, sub.obs_image_id)
     cams = [data.cameras[data.images[int(i)].camera_id] for i in image_ids]
@@ -1039,9 +1181,12 @@ def metric_refinement_options(options: MapperOptions) -> MetricBAOptions:
 
 def metric_refinement_stage(problem: ComponentProblem, proj, choice: UpgradeChoice,
                             data: DatabaseData, options: MapperOptions,
-                            database_copy: Path | None) -> MetricRefinementResult:
+                            database_copy: Path | None,
+                            register_first: bool = False) -> MetricRefinementResult:
     """Every track triangulated from the chosen cameras, pycolmap's BA with track completion;
-    weak images re-localised, missing ones placed by absolute pose, then one more round.
+    weak images re-localised, missing ones placed by absolute pose, then one more round
+    (``register_first``: the missing ones placed before the first BA, which then refines
+    them too — for cameras that are already metric and refined, as a merge's).
     Raises ValueError when nothing is left to refine."""
     if choice.core_ba is not None:
         logger.info("metric BA on the core tracks: %d iterations, %.2f s",
@@ -1052,9 +1197,14 @@ def metric_refinement_stage(problem: ComponentProblem, proj, choice: UpgradeChoi
                         options.metric_ba.filter_max_reproj_error * 4)
     for camera_id, params in (choice.camera_params or {}).items():
         rec.cameras[int(camera_id)].params = params
+    first = register_missing_images(rec, problem.image_ids, db, metric_options,
+                                    options.register_min_inliers) \
+        if register_first and options.register_images else []
     info = metric_refinement(rec, metric_options, database_path=db)
     result = MetricRefinementResult(rec, info["rounds"], info["final"],
                                     list(info["deregistered_image_ids"]))
+    result.registered_by_pose_ids = [i for i in first
+                                     if i not in result.deregistered_image_ids]
     # An image that kept few of its observations has a pose the metric BA could not pull back
     # (a projectively distorted camera, e.g. a near-planar view of a facade): re-localise it
     # on the other images' points.  Images no triplet reached, or that the metric BA removed,

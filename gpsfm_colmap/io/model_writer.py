@@ -106,7 +106,7 @@ def _write_models(
                 rec.write_binary(str(tmp))
             else:
                 rec.write_text(str(tmp))
-            if projective is not None and k < len(projective):
+            if projective is not None and k < len(projective) and projective[k]:
                 _write_projective(tmp / "projective_cameras.txt", projective[k])
             os.chmod(tmp, folder_mode())  # mkdtemp makes it 0700
             final = output_path / str(k)

@@ -1,0 +1,193 @@
+"""Partitioned components: the cut into overlapping clusters, and the merge of their models."""
+
+from __future__ import annotations
+
+import numpy as np
+import pycolmap
+import pytest
+
+from gpsfm_colmap.estimators.cluster_merge import ClusterMergeOptions, merge_clusters
+from gpsfm_colmap.estimators.registration import deregister_images
+from gpsfm_colmap.processors.partition import (
+    PartitionOptions,
+    needs_partition,
+    partition_view_graph,
+)
+from gpsfm_colmap.scene.image_pair import Pair
+from gpsfm_colmap.scene.view_graph import ViewGraph
+
+
+def _grid_graph(rows: int, cols: int, seed: int = 0) -> tuple[ViewGraph, dict[int, tuple]]:
+    """Images on a grid, each paired with its 8 neighbours (inliers falling with distance)."""
+    rng = np.random.default_rng(seed)
+    at = {r * cols + c + 1: (r, c) for r in range(rows) for c in range(cols)}
+    pairs = []
+    for i, (r, c) in at.items():
+        for j, (r2, c2) in at.items():
+            if j > i and max(abs(r - r2), abs(c - c2)) == 1:
+                n = int(200 / np.hypot(r - r2, c - c2) + rng.integers(0, 20))
+                pairs.append(Pair(i, j, 2, np.eye(3), np.zeros((n, 2), np.uint32)))
+    return ViewGraph.from_pairs(pairs), at
+
+
+def test_cut_covers_every_image_once_in_connected_compact_leaves():
+    graph, at = _grid_graph(9, 22)  # the 198-image survey's layout
+    options = PartitionOptions(leaf_max_num_images=48, image_overlap=12)
+    clusters = partition_view_graph(graph, options)
+    assert len(clusters) == 5  # ceil(198 / 48)
+    leaves = np.concatenate([c.leaf for c in clusters])
+    assert np.array_equal(np.sort(leaves), graph.image_ids)  # each image in exactly one leaf
+    for c in clusters:
+        assert c.leaf.size <= options.leaf_max_num_images
+        assert len(graph.subgraph(c.leaf).components()) == 1
+        extra = np.setdiff1d(c.image_ids, c.leaf)
+        assert extra.size == options.image_overlap
+        assert np.all(np.isin(c.leaf, c.image_ids))
+        # compact: a leaf of 40 grid cells spans far less than the grid's 22 columns
+        rc = np.array([at[int(i)] for i in c.leaf])
+        span = rc.max(axis=0) - rc.min(axis=0) + 1
+        assert span[0] * span[1] <= 3 * c.leaf.size
+    # the same cut every run
+    again = partition_view_graph(graph, options)
+    assert all(np.array_equal(a.image_ids, b.image_ids) for a, b in zip(clusters, again))
+
+
+def test_small_component_is_not_cut():
+    graph, _ = _grid_graph(5, 10)
+    options = PartitionOptions(leaf_max_num_images=48, image_overlap=12)
+    assert not needs_partition(graph.n_images, options)
+    (only,) = partition_view_graph(graph, options)
+    assert np.array_equal(only.image_ids, graph.image_ids)
+    assert not needs_partition(10_000, PartitionOptions(leaf_max_num_images=0))
+
+
+def test_options_are_checked():
+    assert PartitionOptions().validate() == ""
+    assert PartitionOptions(leaf_max_num_images=-1).validate()
+    assert PartitionOptions(image_overlap=2).validate()
+
+
+# --------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def truth():
+    pycolmap.set_random_seed(4)
+    opt = pycolmap.SyntheticDatasetOptions()
+    opt.num_rigs = 1
+    opt.num_cameras_per_rig = 1
+    opt.num_frames_per_rig = 14
+    opt.num_points3D = 400
+    return pycolmap.synthesize_dataset(opt)
+
+
+def _cluster(truth, keep: set[int], sim: pycolmap.Sim3d | None):
+    rec = pycolmap.Reconstruction(truth)
+    deregister_images(rec, [i for i in rec.reg_image_ids() if i not in keep])
+    if sim is not None:
+        rec.transform(sim)
+    return rec
+
+
+def _sim(seed: int) -> pycolmap.Sim3d:
+    rng = np.random.default_rng(seed)
+    q = rng.normal(size=4)
+    q /= np.linalg.norm(q)
+    return pycolmap.Sim3d(float(rng.uniform(0.3, 3.0)), pycolmap.Rotation3d(q),
+                          rng.normal(size=3) * 5)
+
+
+def test_merge_brings_clusters_into_the_reference_frame(truth):
+    ids = sorted(truth.reg_image_ids())
+    a, b, c = set(ids[:8]), set(ids[4:12]), set(ids[8:])  # 4 shared each
+    recs = [_cluster(truth, a, None), _cluster(truth, b, _sim(1)), _cluster(truth, c, _sim(2))]
+    leaves = [np.array(ids[:5]), np.array(ids[5:10]), np.array(ids[10:])]
+    merged = merge_clusters(recs, leaves)
+    assert sorted(merged.merged_clusters) == [0, 1, 2]
+    assert merged.image_ids.tolist() == ids
+    # cluster 0 has the most images: the reference frame, the truth's own here
+    for k, i in enumerate(ids):
+        pose = truth.image(i).cam_from_world()
+        np.testing.assert_allclose(merged.R[k], pose.rotation.matrix(), atol=1e-6)
+        np.testing.assert_allclose(merged.t[k], pose.translation, atol=1e-5)
+    (cam,) = truth.cameras.values()
+    np.testing.assert_allclose(merged.camera_params[cam.camera_id], cam.params)
+    np.testing.assert_allclose(merged.K[0], cam.calibration_matrix())
+
+
+def test_merge_rejects_a_cluster_whose_cameras_disagree(truth):
+    ids = sorted(truth.reg_image_ids())
+    a, b = set(ids[:9]), set(ids[5:])
+    bent = _cluster(truth, b, _sim(3))
+    for i in sorted(b)[:4]:  # the shared cameras turned 0.25° against the cluster's points
+        im = bent.image(i)
+        turn = pycolmap.Rigid3d(pycolmap.Rotation3d(np.radians([0.0, 0.25, 0.0])),
+                                np.zeros(3))
+        im.frame.rig_from_world = turn * im.frame.rig_from_world
+    merged = merge_clusters([_cluster(truth, a, None), bent],
+                            [np.array(ids[:7]), np.array(ids[7:])],
+                            ClusterMergeOptions(max_rotation_deg=0.1))
+    assert merged.merged_clusters == [0]
+    (rejected,) = [x for x in merged.alignments if not x.accepted]
+    assert rejected.cluster == 1 and rejected.rotation_deg > 0.1, rejected.why
+    assert merged.image_ids.tolist() == ids[:9]  # the rest is left to absolute pose
+
+
+def test_merge_rejects_a_cluster_whose_focal_length_disagrees(truth):
+    """The same camera in three clusters: the one whose focal length is 10 % off the others'
+    (a wrong upgrade its own pairs cannot tell) is not merged, its leaf's images are left to
+    absolute pose."""
+    ids = sorted(truth.reg_image_ids())
+    a, b, c = set(ids[:8]), set(ids[4:12]), set(ids[8:])
+    recs = [_cluster(truth, a, None), _cluster(truth, b, _sim(1)), _cluster(truth, c, _sim(2))]
+    (cam,) = recs[2].cameras.values()
+    params = np.array(cam.params)
+    params[list(cam.focal_length_idxs())] *= 1.1
+    recs[2].cameras[cam.camera_id].params = params
+    merged = merge_clusters(recs, [np.array(ids[:5]), np.array(ids[5:10]), np.array(ids[10:])])
+    assert sorted(merged.merged_clusters) == [0, 1]
+    (rejected,) = [x for x in merged.alignments if not x.accepted]
+    assert rejected.cluster == 2 and "focal length" in rejected.why
+    assert merged.image_ids.tolist() == ids[:12]
+
+
+# --------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def partitioned_run(tmp_path_factory):
+    """The demo scene (24 images) cut into three clusters of 14 (leaves of 8, overlap 6)."""
+    from gpsfm_colmap.controllers.demo import make_demo_database
+    from gpsfm_colmap.controllers.mapper import MapperOptions, run_mapper
+
+    d = tmp_path_factory.mktemp("partitioned")
+    truth = make_demo_database(d / "database.db", num_images=24, seed=0)
+    options = MapperOptions(partition=PartitionOptions(leaf_max_num_images=8, image_overlap=6))
+    before = (d / "database.db").read_bytes()
+    result = run_mapper(d / "database.db", options)
+    assert (d / "database.db").read_bytes() == before
+    return result, truth
+
+
+def test_partitioned_component_is_one_verified_model(partitioned_run):
+    from gpsfm_colmap.evaluation import compare_to_ground_truth
+
+    result, truth = partitioned_run
+    (m,) = result.models
+    assert m.clusters is not None and len(m.clusters) == 3
+    assert all(c is not None and c.verified for c in m.clusters)
+    assert sorted(m.merge.merged_clusters) == [0, 1, 2]
+    assert all(c.reconstruction.num_reg_images() <= 14 for c in m.clusters)
+    assert m.verified and m.projective is None
+    acc = compare_to_ground_truth(m.reconstruction, truth)
+    assert acc["registered"] == 24
+    assert acc["rot_median_deg"] < 0.2
+    assert acc["focal_median_rel"] < 0.01
+    assert "partition" in result.times and "cluster merge" in result.times
+
+
+def test_partitioned_model_report(partitioned_run, tmp_path):
+    pytest.importorskip("matplotlib")
+    from gpsfm_colmap.report import write_report
+
+    result, _ = partitioned_run
+    write_report(result, tmp_path / "report")
+    html = (tmp_path / "report" / "report.html").read_text()
+    assert "overlapping clusters" in html
+    assert "reference frame" in html
