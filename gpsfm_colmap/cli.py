@@ -235,6 +235,8 @@ _CLI_OPTIONS: list[tuple[str, str, str]] = [
     ("binary", "binary", "write binary (1) or text (0) models"),
     ("seed", "seed", "random seed"),
     ("num_threads", "num_threads", "threads (-1: all cores)"),
+    ("cluster_workers", "cluster_workers",
+     "worker processes for a partitioned component's clusters (0: one per thread; 1: none)"),
 ]
 
 

@@ -191,3 +191,48 @@ def test_partitioned_model_report(partitioned_run, tmp_path):
     html = (tmp_path / "report" / "report.html").read_text()
     assert "overlapping clusters" in html
     assert "reference frame" in html
+
+
+def test_clusters_in_this_process_give_the_same_model(partitioned_run):
+    """cluster_workers = 1 (one after the other here) against the worker processes of the
+    fixture (two on a machine with two cores): the same model up to the threads' rounding
+    (each cluster's random seed is its own)."""
+    import tempfile
+    from pathlib import Path
+
+    from gpsfm_colmap.controllers.demo import make_demo_database
+    from gpsfm_colmap.controllers.mapper import MapperOptions, run_mapper
+
+    result, _ = partitioned_run
+    with tempfile.TemporaryDirectory() as d:
+        make_demo_database(Path(d) / "database.db", num_images=24, seed=0)
+        options = MapperOptions(cluster_workers=1, partition=PartitionOptions(
+            leaf_max_num_images=8, image_overlap=6))
+        (m,) = run_mapper(Path(d) / "database.db", options).models
+    (ref,) = result.models
+    a, b = m.reconstruction, ref.reconstruction
+    assert sorted(a.reg_image_ids()) == sorted(b.reg_image_ids())
+    for i in a.reg_image_ids():
+        Ra = a.image(i).cam_from_world().rotation.matrix()
+        Rb = b.image(i).cam_from_world().rotation.matrix()
+        # the models' frames are the reference cluster's: the same cluster in both runs
+        angle = np.degrees(np.arccos(np.clip((np.trace(Ra.T @ Rb) - 1) / 2, -1, 1)))
+        assert angle < 0.05
+
+
+def test_pool_survives_a_dead_worker():
+    """A worker that dies costs its cluster only; the others run on the remaining worker."""
+    from gpsfm_colmap.controllers.cluster_pool import ClusterJob, ClusterPool, ClusterTask
+    from gpsfm_colmap.controllers.mapper import MapperOptions
+
+    job = ClusterJob(None, None, None, {}, None, frozenset(), 4)
+    tasks = [ClusterTask(k, np.arange(3), MapperOptions()) for k in range(1, 4)]
+    with ClusterPool(2, job) as pool:
+        pool.procs[0].kill()
+        pool.procs[0].wait()
+        out = pool.run(tasks)
+    assert sorted(out) == [1, 2, 3]
+    dead = [k for k, o in out.items() if o.error]
+    assert len(dead) <= 1 and all("worker" in out[k].error for k in dead)
+    # the clusters the living worker ran: no model (the job has no data), and no error
+    assert all(o.model is None and not o.error for k, o in out.items() if k not in dead)

@@ -89,6 +89,7 @@ from ..processors.view_graph_cleaning import (
 from ..scene.camera import mean_focal_length, principal_point
 from ..scene.tracks import TrackOptions, Tracks, build_tracks, longest_tracks_per_view
 from ..scene.view_graph import ViewGraph
+from .cluster_pool import ClusterJob, ClusterPool, ClusterTask
 from .projective import ProjectiveOptions, projective_reconstruction
 
 
@@ -219,6 +220,11 @@ class MapperOptions:
     #: one thread the model can differ between runs at rounding level (Ceres' threaded BA);
     #: ``num_threads = 1`` repeats exactly.
     num_threads: int = -1
+    #: A partitioned component's clusters after the first run in this many worker processes
+    #: side by side (controllers.cluster_pool; each with num_threads / workers threads);
+    #: ≤ 0: one per thread; 1: one after the other in this process.  The model does not
+    #: depend on it (each cluster's random seed is its own), up to the threads' rounding.
+    cluster_workers: int = 0
 
     def validate(self) -> None:
         checks = [
@@ -738,6 +744,36 @@ def reconstruct_component(
     return best
 
 
+def reconstruct_cluster(
+    k: int, image_ids: np.ndarray, n_clusters: int, data: DatabaseData, tracks: Tracks,
+    graph: ViewGraph, F: dict[int, np.ndarray], options: MapperOptions, timer: StageTimer,
+    database_copy: Path | None, down_weighted: frozenset = frozenset(),
+) -> ModelResult | None:
+    """Cluster ``k`` of a partitioned component (``image_ids`` of the component's ``graph``)
+    as a component of its own, without its final BA; None when it gives no verified model.
+    pycolmap's random seed is set from ``options.seed`` and ``k``: the same model in this
+    process or in a worker (controllers.cluster_pool)."""
+    import pycolmap
+
+    pycolmap.set_random_seed(int(options.seed) + k)
+    label = f"cluster {k + 1}/{n_clusters}"
+    logger.info("%s: %d images", label, len(image_ids))
+    try:
+        m = reconstruct_component(data, tracks, graph.subgraph(image_ids), F, options, timer,
+                                  database_copy, down_weighted, final_ba=False)
+    except Exception as e:  # one cluster's failure leaves its images to the others
+        logger.warning("%s failed: %s: %s", label, type(e).__name__, e,
+                       exc_info=logger.isEnabledFor(logging.DEBUG))
+        return None
+    if m is None:
+        logger.warning("%s: no model; its images are left to the others' points", label)
+        return None
+    if not m.verified:
+        logger.warning("%s: its model failed verification; not merged", label)
+        return None
+    return m
+
+
 def reconstruct_partitioned(
     data: DatabaseData, tracks: Tracks, graph: ViewGraph, F: dict[int, np.ndarray],
     options: MapperOptions, timer: StageTimer, database_copy: Path | None,
@@ -761,33 +797,56 @@ def reconstruct_partitioned(
     # built again from every triplet (its images are placed by absolute pose on the merged
     # clusters' points instead, as the metric stage places any image no triplet reached).
     cluster_options = dataclasses.replace(options, projective_retry=False)
-    pp_test = None
-    models: list[ModelResult | None] = []
-    for k, cluster in enumerate(progress(clusters, "clusters", unit="cluster")):
-        label = f"cluster {k + 1}/{len(clusters)}"
-        logger.info("%s: %d images", label, cluster.image_ids.size)
-        try:
-            m = reconstruct_component(data, tracks, graph.subgraph(cluster.image_ids), F,
-                                      cluster_options, timer, database_copy, down_weighted,
-                                      final_ba=False)
-        except Exception as e:  # one cluster's failure leaves its images to the others
-            logger.warning("%s failed: %s: %s", label, type(e).__name__, e,
-                           exc_info=logger.isEnabledFor(logging.DEBUG))
-            m = None
-        if m is not None and not m.verified:
-            logger.warning("%s: its model failed verification; not merged", label)
-            m = None
-        elif m is None:
-            logger.warning("%s: no model; its images are left to the others' points", label)
-        elif pp_test is None and m.principal_points is not None:
-            # The first cluster's principal-point test decides for the others and the merge
-            # (one test instead of one per cluster: the same cameras).
-            pp_test = m.principal_points
-            cluster_options = _with_principal_points(cluster_options, pp_test) if \
-                pp_test["free"] else dataclasses.replace(cluster_options, metric_ba=(
-                    dataclasses.replace(cluster_options.metric_ba,
-                                        principal_point_min_images=0)))
-        models.append(m)
+    K = len(clusters)
+    workers = min(options.num_threads if options.cluster_workers <= 0
+                  else options.cluster_workers, K - 1)
+    pool = None
+    if workers > 1:  # started now: their start-up overlaps the first cluster
+        pool = ClusterPool(workers, ClusterJob(
+            data, tracks, graph, F, database_copy, down_weighted, K,
+            threads=max(1, options.num_threads // workers), log_level=logger.getEffectiveLevel()))
+        logger.info("clusters 2-%d on %d worker processes (%d thread(s) each)", K, workers,
+                    pool.job.threads)
+    models: list[ModelResult | None] = [None] * K
+    try:
+        with timer("clusters"):
+            models[0] = reconstruct_cluster(0, clusters[0].image_ids, K, data, tracks, graph,
+                                            F, cluster_options, timer, database_copy,
+                                            down_weighted)
+            pp_test = models[0].principal_points if models[0] is not None else None
+            if pp_test is not None:
+                # The first cluster's principal-point test decides for the others and the
+                # merge (one test instead of one per cluster: the same cameras).
+                cluster_options = _with_principal_points(cluster_options, pp_test) if \
+                    pp_test["free"] else dataclasses.replace(cluster_options, metric_ba=(
+                        dataclasses.replace(cluster_options.metric_ba,
+                                            principal_point_min_images=0)))
+            if pool is not None:
+                finished = [1]
+
+                def done(k: int, outcome) -> None:
+                    for name, t in outcome.times.items():  # (summed over the workers)
+                        timer.times[name] = timer.times.get(name, 0.0) + t
+                    if outcome.error:
+                        logger.warning("cluster %d/%d failed: %s", k + 1, K, outcome.error)
+                    finished[0] += 1
+                    logger.info("clusters: %d/%d done (cluster %d: %s)", finished[0], K, k + 1,
+                                "a model" if outcome.model is not None else "no model")
+                outcomes = pool.run([ClusterTask(k, clusters[k].image_ids, cluster_options)
+                                     for k in range(1, K)], on_done=done)
+                for k, o in outcomes.items():
+                    models[k] = o.model
+            else:
+                for k in progress(range(1, K), "clusters", unit="cluster"):
+                    models[k] = reconstruct_cluster(k, clusters[k].image_ids, K, data, tracks,
+                                                    graph, F, cluster_options, timer,
+                                                    database_copy, down_weighted)
+    finally:
+        if pool is not None:
+            pool.close()
+    if pp_test is None:  # the first cluster with a test (each tested itself)
+        pp_test = next((m.principal_points for m in models
+                        if m is not None and m.principal_points is not None), None)
     if all(m is None for m in models):
         return None
     with timer("cluster merge"):
