@@ -756,11 +756,12 @@ def _clusters_html(m: ModelResult, names: dict[int, str]) -> str:
             focal = ", ".join(f"{mean_focal_length(cam):.1f}"
                               for cam in c.reconstruction.cameras.values())
             state = ("reference frame" if a is not None and a.accepted and a.target < 0 else
-                     f"merged (onto cluster {a.target}; shared cameras {a.rotation_deg:.3f}°, "
+                     f"merged (onto cluster {a.target + 1}; shared cameras "
+                     f"{a.rotation_deg:.3f}°, "
                      f"centres {100 * a.centre_fraction:.2f} % of the extent)"
                      if a is not None and a.accepted else
                      f"not merged: {a.why}" if a is not None else "not merged")
-        rows.append([str(k), str(len(c.image_ids)) if c is not None else "–",
+        rows.append([str(k + 1), str(len(c.image_ids)) if c is not None else "–",
                      str(c.reconstruction.num_reg_images()) if c is not None else "–",
                      _e(focal), _e(state)])
     return ("<p>This component was reconstructed as overlapping clusters (each its own "

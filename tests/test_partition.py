@@ -52,6 +52,27 @@ def test_cut_covers_every_image_once_in_connected_compact_leaves():
     assert all(np.array_equal(a.image_ids, b.image_ids) for a, b in zip(clusters, again))
 
 
+def test_leaves_stay_within_the_limit_on_an_irregular_graph():
+    """Random points, each paired with its 6 nearest neighbours, and one hub image paired with
+    a third of them: every leaf connected and within the limit, every image in one leaf."""
+    rng = np.random.default_rng(3)
+    xy = rng.uniform(0, 10, size=(150, 2))
+    d = np.linalg.norm(xy[:, None] - xy[None], axis=2)
+    edges = {(min(i, j), max(i, j)) for i in range(150) for j in np.argsort(d[i])[1:7]}
+    edges |= {(0, int(j)) for j in rng.choice(np.arange(1, 150), 50, replace=False)}
+    pairs = [Pair(i + 1, j + 1, 2, np.eye(3), np.zeros((int(rng.integers(20, 300)), 2),
+                                                        np.uint32)) for i, j in sorted(edges)]
+    graph = ViewGraph.from_pairs(pairs)
+    assert len(graph.components()) == 1
+    options = PartitionOptions(leaf_max_num_images=20, image_overlap=6)
+    clusters = partition_view_graph(graph, options)
+    leaves = np.concatenate([c.leaf for c in clusters])
+    assert np.array_equal(np.sort(leaves), graph.image_ids)
+    for c in clusters:
+        assert 0 < c.leaf.size <= 20
+        assert len(graph.subgraph(c.leaf).components()) == 1
+
+
 def test_small_component_is_not_cut():
     graph, _ = _grid_graph(5, 10)
     options = PartitionOptions(leaf_max_num_images=48, image_overlap=12)
@@ -113,6 +134,25 @@ def test_merge_brings_clusters_into_the_reference_frame(truth):
     np.testing.assert_allclose(merged.K[0], cam.calibration_matrix())
 
 
+def test_merge_aligns_by_the_cameras_of_several_merged_clusters(truth):
+    """A cluster that shares 3 images with each of two merged clusters (too few with either
+    alone for pycolmap's alignment) is aligned by the six shared cameras together."""
+    ids = sorted(truth.reg_image_ids())
+    a, c = set(ids[:8]), set(ids[:4] + ids[8:11])
+    b = set(ids[5:11])
+    recs = [_cluster(truth, a, None), _cluster(truth, c, _sim(5)), _cluster(truth, b, _sim(6))]
+    leaves = [np.array(ids[:5]), np.array(ids[8:11]), np.array(ids[5:8])]
+    merged = merge_clusters(recs, leaves)
+    assert sorted(merged.merged_clusters) == [0, 1, 2]
+    (via_union,) = [x for x in merged.alignments if x.cluster == 2]
+    assert via_union.shared_images == 6
+    assert merged.image_ids.tolist() == ids[:11]
+    for k, i in enumerate(ids[:11]):
+        pose = truth.image(i).cam_from_world()
+        np.testing.assert_allclose(merged.R[k], pose.rotation.matrix(), atol=1e-6)
+        np.testing.assert_allclose(merged.t[k], pose.translation, atol=1e-5)
+
+
 def test_merge_rejects_a_cluster_whose_cameras_disagree(truth):
     ids = sorted(truth.reg_image_ids())
     a, b = set(ids[:9]), set(ids[5:])
@@ -158,7 +198,8 @@ def partitioned_run(tmp_path_factory):
 
     d = tmp_path_factory.mktemp("partitioned")
     truth = make_demo_database(d / "database.db", num_images=24, seed=0)
-    options = MapperOptions(partition=PartitionOptions(leaf_max_num_images=8, image_overlap=6))
+    options = MapperOptions(cluster_workers=2, partition=PartitionOptions(
+        leaf_max_num_images=8, image_overlap=6))
     before = (d / "database.db").read_bytes()
     result = run_mapper(d / "database.db", options)
     assert (d / "database.db").read_bytes() == before
@@ -194,9 +235,9 @@ def test_partitioned_model_report(partitioned_run, tmp_path):
 
 
 def test_clusters_in_this_process_give_the_same_model(partitioned_run):
-    """cluster_workers = 1 (one after the other here) against the worker processes of the
-    fixture (two on a machine with two cores): the same model up to the threads' rounding
-    (each cluster's random seed is its own)."""
+    """cluster_workers = 1 (one after the other here) against the fixture's two worker
+    processes: the same model up to the threads' rounding (each cluster's random seed is its
+    own, and the merge's is set after them)."""
     import tempfile
     from pathlib import Path
 

@@ -22,9 +22,13 @@ from __future__ import annotations
 import logging
 import os
 import pickle
+import re
+import signal
+import site
 import subprocess
 import sys
 import tempfile
+import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -86,48 +90,69 @@ def _restore(m: Any, folder: Path) -> Any:
     return m
 
 
+#: A worker's answer on its protocol pipe.
+_ANSWER = re.compile(r"^(\d+) (ok|error .*)$")
+
+
 class ClusterPool:
-    """``n`` worker processes for the clusters of one component; a context manager."""
+    """``n`` worker processes for the clusters of one component; a context manager.  Raises
+    OSError (or pickle's errors) when the job cannot be written or a worker not started;
+    nothing is left running then."""
 
     def __init__(self, n: int, job: ClusterJob) -> None:
         self.n, self.job = n, job
+        self.procs: list[subprocess.Popen] = []
         self._tmp = tempfile.TemporaryDirectory(prefix="gpsfm_clusters_",
                                                 ignore_cleanup_errors=True)
         self.dir = Path(self._tmp.name)
-        with open(self.dir / "job.pkl", "wb") as f:
-            pickle.dump(job, f, protocol=pickle.HIGHEST_PROTOCOL)
-        env = dict(os.environ)
-        for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
-                  "NUMBA_NUM_THREADS"):
-            env[k] = str(job.threads)
-        # (the package as the parent imported it, also when it runs from a source tree)
-        root = str(Path(__file__).resolve().parents[2])
-        env["PYTHONPATH"] = os.pathsep.join([root] + ([env["PYTHONPATH"]]
-                                                      if env.get("PYTHONPATH") else []))
-        self.procs = [subprocess.Popen(
-            [sys.executable, "-m", "gpsfm_colmap.controllers.cluster_pool",
-             str(self.dir / "job.pkl")], stdin=subprocess.PIPE, stdout=subprocess.PIPE,
-            text=True, env=env, bufsize=1) for _ in range(n)]
+        try:
+            with open(self.dir / "job.pkl", "wb") as f:
+                pickle.dump(job, f, protocol=pickle.HIGHEST_PROTOCOL)
+            env = dict(os.environ)
+            for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS",
+                      "NUMBA_NUM_THREADS"):
+                env[k] = str(job.threads)
+            # The package the parent imported, also from a source tree (an installed one is
+            # on the worker's path already); the workers run in the pool's folder, so that a
+            # module in the caller's working directory cannot shadow one of theirs.
+            root = str(Path(__file__).resolve().parents[2])
+            if root not in site.getsitepackages() + [site.getusersitepackages()]:
+                env["PYTHONPATH"] = os.pathsep.join(
+                    [root] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
+            for _ in range(n):
+                self.procs.append(subprocess.Popen(
+                    [sys.executable, "-m", "gpsfm_colmap.controllers.cluster_pool",
+                     str(self.dir / "job.pkl")], stdin=subprocess.PIPE,
+                    stdout=subprocess.PIPE, text=True, env=env, bufsize=1, cwd=self.dir))
+        except BaseException:
+            self.close(kill=True)
+            raise
 
     def __enter__(self) -> "ClusterPool":
         return self
 
-    def __exit__(self, *exc: object) -> None:
-        self.close()
+    def __exit__(self, exc_type, *exc: object) -> None:
+        self.close(kill=exc_type is not None)
 
-    def close(self) -> None:
+    def close(self, kill: bool = False) -> None:
+        """End the workers (at once with ``kill``: the run is being abandoned) and remove
+        the pool's folder."""
         for p in self.procs:
-            if p.poll() is None:
-                try:
-                    p.stdin.close()
-                except OSError:
-                    pass
+            if kill and p.poll() is None:
+                p.kill()
+            try:
+                p.stdin.close()
+            except OSError:
+                pass
+        deadline = time.monotonic() + 10.0
         for p in self.procs:
             try:
-                p.wait(timeout=10)
+                p.wait(timeout=max(0.1, deadline - time.monotonic()))
             except subprocess.TimeoutExpired:
                 p.kill()
                 p.wait()
+            if p.stdout is not None:
+                p.stdout.close()
         self._tmp.cleanup()
 
     def run(self, tasks: list[ClusterTask], on_done=None) -> dict[int, ClusterOutcome]:
@@ -141,7 +166,12 @@ class ClusterPool:
         sel = selectors.DefaultSelector()
         for w, p in enumerate(self.procs):
             sel.register(p.stdout, selectors.EVENT_READ, w)
+        try:
+            return self._run(todo, busy, out, sel, on_done)
+        finally:
+            sel.close()
 
+    def _run(self, todo, busy, out, sel, on_done) -> dict[int, ClusterOutcome]:
         def give(w: int) -> None:
             if not todo:
                 return
@@ -162,17 +192,21 @@ class ClusterPool:
             for key, _ in sel.select():
                 w = key.data
                 line = self.procs[w].stdout.readline()
-                k = busy.pop(w, None)
                 if not line:  # the worker died
                     sel.unregister(key.fileobj)
+                    k = busy.pop(w, None)
                     if k is not None:
                         out[k] = ClusterOutcome(error=f"its worker process ended (exit "
                                                       f"{self.procs[w].wait()})")
                         if on_done:
                             on_done(k, out[k])
                     continue
-                k_done, _, status = line.strip().partition(" ")
-                k = int(k_done)
+                answer = _ANSWER.match(line.strip())
+                if answer is None or int(answer.group(1)) != busy.get(w):
+                    logger.debug("worker %d: unexpected line %r", w, line)
+                    continue
+                busy.pop(w)
+                k, status = int(answer.group(1)), answer.group(2)
                 if status == "ok":
                     with open(self.dir / f"{k}.pkl", "rb") as f:
                         o = pickle.load(f)
@@ -186,6 +220,8 @@ class ClusterPool:
                 give(w)
         for t in todo:  # every worker died
             out[t.k] = ClusterOutcome(error="no worker process left")
+            if on_done:
+                on_done(t.k, out[t.k])
         return out
 
 
@@ -195,8 +231,16 @@ def _worker(job_path: str) -> int:
     from ..log import StageTimer, quiet_pycolmap
     from .mapper import _with_threads, reconstruct_cluster
 
+    # The answers go to a copy of the pipe the parent reads; anything a library prints to
+    # stdout goes to stderr instead.  Ctrl-C is the parent's to handle (it ends the workers).
+    proto = os.fdopen(os.dup(1), "w", buffering=1)
+    os.dup2(2, 1)
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
     with open(job_path, "rb") as f:
         job: ClusterJob = pickle.load(f)
+    from .. import log
+
+    log._stderr_is_terminal = lambda: False  # several workers' progress bars would garble
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(logging.Formatter(
         f"[%(asctime)s %(levelname)s] [worker {os.getpid()}] %(message)s", "%H:%M:%S"))
@@ -204,6 +248,14 @@ def _worker(job_path: str) -> int:
     logger.setLevel(job.log_level)
     logger.propagate = False
     out_dir = Path(job_path).parent
+    # A copy of its own of the parent's private database (pycolmap opens it read-write; the
+    # parent's was written and closed before the pool started).
+    database_copy = None
+    if job.database_copy is not None:
+        import shutil
+
+        database_copy = out_dir / f"database{os.getpid()}.db"
+        shutil.copyfile(job.database_copy, database_copy)
     with quiet_pycolmap():
         for line in sys.stdin:
             k_text, _, task_path = line.strip().partition(" ")
@@ -216,7 +268,7 @@ def _worker(job_path: str) -> int:
                                                             num_threads=job.threads))
                 m = reconstruct_cluster(task.k, task.image_ids, job.n_clusters, job.data,
                                         job.tracks, job.graph, job.F, options, timer,
-                                        job.database_copy, job.down_weighted)
+                                        database_copy, job.down_weighted)
                 if m is not None:
                     m = _strip(m, out_dir / str(k))
                 with open(out_dir / f"{k}.pkl", "wb") as f:
@@ -225,14 +277,15 @@ def _worker(job_path: str) -> int:
                 status = "ok"
             except Exception as e:  # reported by the parent, which goes on without it
                 status = f"error {type(e).__name__}: {e}".replace("\n", " ")
-            sys.stdout.write(f"{k} {status}\n")
-            sys.stdout.flush()
+            proto.write(f"{k} {status}\n")
+            proto.flush()
     return 0
 
 
 if __name__ == "__main__":
-    # (the package's module, not this __main__ copy: what the worker pickles must name
-    # gpsfm_colmap.controllers.cluster_pool's classes)
-    from gpsfm_colmap.controllers.cluster_pool import _worker as _package_worker
+    # The package's module, not this __main__ copy: what the worker pickles must name
+    # gpsfm_colmap.controllers.cluster_pool's classes (and a relative import cannot run here).
+    import importlib
 
-    sys.exit(_package_worker(sys.argv[1]))
+    sys.exit(importlib.import_module("gpsfm_colmap.controllers.cluster_pool")._worker(
+        sys.argv[1]))

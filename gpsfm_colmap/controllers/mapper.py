@@ -32,6 +32,7 @@ from __future__ import annotations
 import dataclasses
 import logging
 import os
+import pickle
 import tempfile
 import time
 from dataclasses import dataclass, field
@@ -258,6 +259,12 @@ class MapperOptions:
             (0 < self.calibration_blocks.min_fraction <= 1,
              "calibration_blocks.min_fraction must be in (0, 1]"),
             (not self.partition.validate(), self.partition.validate()),
+            (not self.partition.leaf_max_num_images or
+             self.partition.image_overlap >= self.cluster_merge.min_shared_images,
+             "image_overlap must be at least cluster_merge.min_shared_images "
+             f"({self.cluster_merge.min_shared_images}): the merge aligns by them"),
+            (self.cluster_merge.min_shared_images >= 3,
+             "cluster_merge.min_shared_images must be at least 3"),
         ]
         for ok, message in checks:
             if not ok:
@@ -744,6 +751,17 @@ def reconstruct_component(
     return best
 
 
+def _component_data(data: DatabaseData, graph: ViewGraph) -> DatabaseData:
+    """``data`` with only the images, keypoints and pairs of ``graph``'s component (what the
+    cluster workers get: each holds a copy)."""
+    ids = set(graph.image_ids.tolist())
+    images = {i: im for i, im in data.images.items() if i in ids}
+    cams = {im.camera_id for im in images.values()}
+    return dataclasses.replace(
+        data, images=images, cameras={c: v for c, v in data.cameras.items() if c in cams},
+        keypoints={i: v for i, v in data.keypoints.items() if i in ids}, pairs=list(graph.pairs))
+
+
 def reconstruct_cluster(
     k: int, image_ids: np.ndarray, n_clusters: int, data: DatabaseData, tracks: Tracks,
     graph: ViewGraph, F: dict[int, np.ndarray], options: MapperOptions, timer: StageTimer,
@@ -755,7 +773,7 @@ def reconstruct_cluster(
     process or in a worker (controllers.cluster_pool)."""
     import pycolmap
 
-    pycolmap.set_random_seed(int(options.seed) + k)
+    pycolmap.set_random_seed((int(options.seed) + k) % 2**31)
     label = f"cluster {k + 1}/{n_clusters}"
     logger.info("%s: %d images", label, len(image_ids))
     try:
@@ -787,6 +805,8 @@ def reconstruct_partitioned(
     metric refinement of the whole component from the merged cameras (images no merged
     cluster placed: by absolute pose) -> verification -> final BA.
     """
+    import pycolmap
+
     with timer("partition"):
         clusters = partition_view_graph(graph, options.partition)
     logger.info("component of %d images cut into %d clusters of %s images (leaves of at most "
@@ -802,11 +822,17 @@ def reconstruct_partitioned(
                   else options.cluster_workers, K - 1)
     pool = None
     if workers > 1:  # started now: their start-up overlaps the first cluster
-        pool = ClusterPool(workers, ClusterJob(
-            data, tracks, graph, F, database_copy, down_weighted, K,
-            threads=max(1, options.num_threads // workers), log_level=logger.getEffectiveLevel()))
-        logger.info("clusters 2-%d on %d worker processes (%d thread(s) each)", K, workers,
-                    pool.job.threads)
+        try:
+            pool = ClusterPool(workers, ClusterJob(
+                _component_data(data, graph), tracks.subset(graph.image_ids.tolist()), graph,
+                F, database_copy, down_weighted, K,
+                threads=max(1, options.num_threads // workers),
+                log_level=logger.getEffectiveLevel()))
+            logger.info("clusters 2-%d on %d worker processes (%d thread(s) each)", K,
+                        workers, pool.job.threads)
+        except (OSError, pickle.PicklingError, ValueError) as e:
+            logger.warning("no worker processes (%s: %s); the clusters run one after the "
+                           "other here", type(e).__name__, e)
     models: list[ModelResult | None] = [None] * K
     try:
         with timer("clusters"):
@@ -836,11 +862,19 @@ def reconstruct_partitioned(
                                      for k in range(1, K)], on_done=done)
                 for k, o in outcomes.items():
                     models[k] = o.model
+                # A cluster whose worker process died (killed for memory, a crash) runs here.
+                lost = sorted(k for k, o in outcomes.items() if "worker process" in o.error)
             else:
-                for k in progress(range(1, K), "clusters", unit="cluster"):
-                    models[k] = reconstruct_cluster(k, clusters[k].image_ids, K, data, tracks,
-                                                    graph, F, cluster_options, timer,
-                                                    database_copy, down_weighted)
+                lost = list(range(1, K))
+            for k in progress(lost, "clusters", unit="cluster"):
+                models[k] = reconstruct_cluster(k, clusters[k].image_ids, K, data, tracks,
+                                                graph, F, cluster_options, timer,
+                                                database_copy, down_weighted)
+    except BaseException:
+        if pool is not None:  # the run is abandoned (an error, Ctrl-C): end them at once
+            pool.close(kill=True)
+            pool = None
+        raise
     finally:
         if pool is not None:
             pool.close()
@@ -849,7 +883,8 @@ def reconstruct_partitioned(
                         if m is not None and m.principal_points is not None), None)
     if all(m is None for m in models):
         return None
-    with timer("cluster merge"):
+    pycolmap.set_random_seed(int(options.seed))  # the merge's RANSAC and absolute poses:
+    with timer("cluster merge"):                 # the same draws whoever ran the clusters
         merged = merge_clusters([None if m is None else m.reconstruction for m in models],
                                 [c.leaf for c in clusters], options.cluster_merge)
     for a in merged.alignments:
@@ -862,6 +897,8 @@ def reconstruct_partitioned(
                           if a.accepted and a.target >= 0) or "-")
     problem = component_problem(data, tracks, graph, F, options, down_weighted)
     registered = np.isin(problem.image_ids, merged.image_ids)
+    if not np.array_equal(problem.image_ids[registered], merged.image_ids):  # K, R, t order
+        raise ValueError("the merged images are not the component's, in its order")
     proj = SimpleNamespace(registered=registered, unplaced={
         int(v): "in no cluster whose model was merged" for v in np.flatnonzero(~registered)})
     choice = UpgradeChoice(merged.K, merged.R, merged.t, camera_params=merged.camera_params)

@@ -34,11 +34,11 @@ class ClusterMergeOptions:
     min_inlier_observations: float = 0.3
     max_reproj_error_px: float = 8.0
     #: After the alignment, the shared images' rotations must agree to this median (degrees)
-    #: and their centres to this median fraction of the merged clusters' extent.
+    #: and their centres to this median fraction of the target cluster's extent.
     max_rotation_deg: float = 1.0
     max_centre_fraction: float = 0.02
     #: A camera is one camera in every cluster: a cluster whose focal length of a camera is
-    #: more than this fraction off the median of the clusters that have it (three or more),
+    #: more than this fraction off the one a majority of the clusters that have it agree on,
     #: or off the other cluster's for the shared images of an alignment, is not merged (a
     #: wrong upgrade that its own pairs cannot tell: 28 % off on a 30-image cluster of the
     #: 198-image survey, the right ones within 0.2 %).
@@ -81,31 +81,65 @@ def _rotations(rec: Any, ids: list[int]) -> np.ndarray:
     return np.array([rec.image(i).cam_from_world().rotation.matrix() for i in ids])
 
 
-def _agreement(src: Any, tgt: Any, shared: list[int]) -> tuple[float, float]:
-    """Median rotation angle (degrees) between the shared images' cameras, and median centre
-    distance over the target's extent (its centres' largest spread)."""
-    Rs, Rt = _rotations(src, shared), _rotations(tgt, shared)
-    cos = (np.einsum("nij,nij->n", Rs, Rt) - 1.0) / 2.0
+def _merged_cameras(recs: list[Any], merged: list[int], ids: list[int]
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
+    """Rotations (n, 3, 3), centres (n, 3) and focal lengths (n,) of ``ids`` in the merged
+    clusters' frame (each from the first merged cluster that has it), and the merged centres'
+    extent (their bounding-box diagonal)."""
+    first = {}
+    for j in merged:
+        for i in recs[j].reg_image_ids():
+            first.setdefault(int(i), j)
+    R = np.array([recs[first[i]].image(i).cam_from_world().rotation.matrix() for i in ids])
+    C = np.array([recs[first[i]].image(i).projection_center() for i in ids], np.float64)
+    f = np.array([_focal(recs[first[i]], i) for i in ids])
+    all_C = np.array([recs[j].image(i).projection_center() for i, j in first.items()])
+    extent = float(np.linalg.norm(all_C.max(axis=0) - all_C.min(axis=0))) or 1.0
+    return R, C, f, extent
+
+
+def _agreement(src: Any, recs: list[Any], merged: list[int], shared: list[int]
+               ) -> tuple[float, float, float]:
+    """Medians over the shared images, after the alignment: the rotation angle (degrees)
+    between ``src``'s camera and the merged one, their centres' distance over the merged
+    extent, and |f_src / f_merged - 1|."""
+    R_t, C_t, f_t, extent = _merged_cameras(recs, merged, shared)
+    R_s = _rotations(src, shared)
+    cos = (np.einsum("nij,nij->n", R_s, R_t) - 1.0) / 2.0
     angle = np.degrees(np.arccos(np.clip(cos, -1.0, 1.0)))
-    Ct_all = _centres(tgt, sorted(int(i) for i in tgt.reg_image_ids()))
-    extent = float(np.linalg.norm(Ct_all.max(axis=0) - Ct_all.min(axis=0))) or 1.0
-    d = np.linalg.norm(_centres(src, shared) - _centres(tgt, shared), axis=1)
-    return float(np.median(angle)), float(np.median(d) / extent)
+    d = np.linalg.norm(_centres(src, shared) - C_t, axis=1)
+    f_s = np.array([_focal(src, i) for i in shared])
+    return (float(np.median(angle)), float(np.median(d) / extent),
+            float(np.median(np.abs(f_s / f_t - 1.0))))
+
+
+def _similarity_from_cameras(src: Any, recs: list[Any], merged: list[int],
+                             shared: list[int]) -> pycolmap.Sim3d:
+    """The similarity X_merged = s R X_src + t that maps ``src``'s shared cameras onto the
+    merged ones: R from their orientations (the chordal mean of R_merged_iᵀ R_src_i, which
+    needs no spread of the centres), then s and t from the centres by least squares."""
+    R_t, C_t, _, _ = _merged_cameras(recs, merged, shared)
+    R_s, C_s = _rotations(src, shared), _centres(src, shared)
+    U, _, Vt = np.linalg.svd(np.einsum("nji,njk->ik", R_t, R_s))
+    R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    ds, dt = C_s - C_s.mean(axis=0), C_t - C_t.mean(axis=0)
+    denom = float((ds ** 2).sum())
+    scale = float(np.einsum("ni,ni->", dt, ds @ R.T) / denom) if denom > 0 else 1.0
+    if not scale > 0:
+        scale = 1.0
+    t = C_t.mean(axis=0) - scale * R @ C_s.mean(axis=0)
+    return pycolmap.Sim3d(scale, pycolmap.Rotation3d(R), t)
 
 
 def _focal(rec: Any, image_id: int) -> float:
     return mean_focal_length(rec.camera(rec.image(image_id).camera_id))
 
 
-def _focal_difference(src: Any, tgt: Any, shared: list[int]) -> float:
-    """Median |f_src / f_tgt - 1| over the shared images' cameras."""
-    return float(np.median([abs(_focal(src, i) / _focal(tgt, i) - 1.0) for i in shared]))
-
-
 def _focal_outliers(recs: list[Any], max_difference: float) -> dict[int, float]:
     """cluster -> relative difference, for the clusters whose focal length of a camera is
-    more than ``max_difference`` off the median of the (three or more) clusters that have
-    that camera."""
+    more than ``max_difference`` off the focal length that a strict majority of the clusters
+    with that camera (three or more) agree on; no majority, no verdict (the alignments' own
+    checks still apply)."""
     focals: dict[int, dict[int, float]] = {}  # camera_id -> cluster -> focal
     for k, rec in enumerate(recs):
         if rec is None:
@@ -116,11 +150,15 @@ def _focal_outliers(recs: list[Any], max_difference: float) -> dict[int, float]:
     for per_cluster in focals.values():
         if len(per_cluster) < 3:
             continue
-        median = float(np.median(list(per_cluster.values())))
-        for k, f in per_cluster.items():
-            off = abs(f / median - 1.0)
-            if off > max_difference:
-                out[k] = max(out.get(k, 0.0), off)
+        ks = sorted(per_cluster)
+        f = np.array([per_cluster[k] for k in ks])
+        agree = np.abs(f[None, :] / f[:, None] - 1.0) <= max_difference  # (centre, member)
+        centre = int(np.argmax(agree.sum(axis=1)))  # the most agreed-with (first on ties)
+        if 2 * agree[centre].sum() <= len(ks):
+            continue
+        for j, k in enumerate(ks):
+            if not agree[centre, j]:
+                out[k] = max(out.get(k, 0.0), abs(f[j] / f[centre] - 1.0))
     return out
 
 
@@ -146,35 +184,36 @@ def merge_clusters(recs: list[Any], leaves: list[np.ndarray],
         reg[k] = set()
     order = sorted((k for k in range(len(recs)) if reg[k]), key=lambda k: -len(reg[k]))
     if not order:
-        raise ValueError("no cluster gave a model")
+        raise ValueError("no cluster model could be merged")
     merged = [order[0]]
     alignments.insert(0, ClusterAlignment(order[0], -1, 0))
     pending = set(order[1:])
     while pending:
-        # the pending cluster with the most images shared with one merged cluster
-        best = max(((len(reg[k] & reg[j]), k, j) for k in sorted(pending) for j in merged),
-                   default=(0, -1, -1))
-        n_shared, k, j = best
+        # the pending cluster with the most images shared with the merged ones
+        union = set().union(*(reg[j] for j in merged))
+        n_shared, k = max((len(reg[k] & union), k) for k in sorted(pending))
         if n_shared < options.min_shared_images:
             for k in sorted(pending):
                 alignments.append(ClusterAlignment(
-                    k, -1, max((len(reg[k] & reg[j]) for j in merged), default=0),
-                    accepted=False, why=f"fewer than {options.min_shared_images} images "
-                    "shared with the merged clusters"))
+                    k, -1, len(reg[k] & union), accepted=False,
+                    why=f"fewer than {options.min_shared_images} images shared with the "
+                    "merged clusters"))
             break
         pending.discard(k)
+        shared = sorted(reg[k] & union)
+        n_best, j = max((len(reg[k] & reg[j]), j) for j in merged)
         a = ClusterAlignment(k, j, n_shared)
         alignments.append(a)
-        sim = pycolmap.align_reconstructions_via_reprojections(
-            recs[k], recs[j], min_inlier_observations=options.min_inlier_observations,
-            max_reproj_error=options.max_reproj_error_px)
-        if sim is None:
-            a.accepted, a.why = False, "pycolmap found no similarity from the shared images"
-            continue
+        sim = None
+        if n_best >= options.min_shared_images:  # the 3D points of one merged cluster
+            sim = pycolmap.align_reconstructions_via_reprojections(
+                recs[k], recs[j], min_inlier_observations=options.min_inlier_observations,
+                max_reproj_error=options.max_reproj_error_px)
+        if sim is None:  # the shared cameras of all merged clusters
+            sim = _similarity_from_cameras(recs[k], recs, merged, shared)
         recs[k].transform(sim)
-        shared = sorted(reg[k] & reg[j])
-        a.rotation_deg, a.centre_fraction = _agreement(recs[k], recs[j], shared)
-        a.focal_difference = _focal_difference(recs[k], recs[j], shared)
+        a.rotation_deg, a.centre_fraction, a.focal_difference = \
+            _agreement(recs[k], recs, merged, shared)
         if a.focal_difference > options.max_focal_difference:
             a.accepted = False
             a.why = (f"its shared images' focal lengths differ by a median "

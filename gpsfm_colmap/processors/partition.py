@@ -7,7 +7,7 @@ frame of many nearly parallel views over nearly flat ground bends along its weak
 until no metric upgrade explains it.  COLMAP's hierarchical mapper meets size the same way
 (``pycolmap.SceneClusteringOptions``: clusters of at most ``leaf_max_num_images`` with
 ``image_overlap`` shared images, reconstructed alone, then merged): each cluster here is a
-problem of the size the core handles, and the merge (controllers.partitioned) aligns them by
+problem of the size the core handles, and the merge (estimators.cluster_merge) aligns them by
 their shared images.
 
 pycolmap binds the hierarchical mapper's options and pipeline but not its scene clustering, so
@@ -79,8 +79,19 @@ def partition_view_graph(graph: ViewGraph, options: PartitionOptions) -> list[Cl
         ids = graph.image_ids.copy()
         return [Cluster(ids, ids)]
     A = graph.adjacency().astype(np.float64)
-    n_leaves = int(np.ceil(n / options.leaf_max_num_images))
-    leaves = _bisect(A, np.arange(n), n_leaves)
+    limit = options.leaf_max_num_images
+    leaves = _bisect(A, np.arange(n), int(np.ceil(n / limit)))
+    # A side that kept only its connected piece gets fewer nodes than its leaf count asked
+    # for, the other more: cut the leaves that came out too large once more.
+    for _ in range(n):
+        big = [k for k, v in enumerate(leaves) if v.size > limit]
+        if not big:
+            break
+        k = big[0]
+        parts = _bisect(A, leaves[k], int(np.ceil(leaves[k].size / limit)))
+        if len(parts) == 1:  # (cannot be cut further)
+            break
+        leaves[k:k + 1] = parts
     return [Cluster(graph.image_ids[np.sort(_grow(A, v, options.image_overlap))],
                     graph.image_ids[np.sort(v)]) for v in leaves]
 
