@@ -93,6 +93,11 @@ class MetricBAOptions:
     function_tolerance: float = 1e-6
     gradient_tolerance: float = 1e-10
     parameter_tolerance: float = 1e-8
+    #: Ceres solves with SPARSE_SCHUR up to this many images, ITERATIVE_SCHUR above
+    #: (pycolmap's ``max_num_images_direct_sparse_cpu_solver``, 1000 by default).  The merged
+    #: model of the 1008-image survey (1.3 M observations), 5 LM iterations: 27.9 s sparse
+    #: against 82.8 s iterative (3.0×), the same cost; above 2000 images not measured.
+    max_num_images_direct_sparse_solver: int = 2000
     #: Robust loss of the reprojection residuals: "trivial", "soft_l1", "cauchy" or "huber".
     loss: str = "cauchy"
     #: Scale of the robust loss in pixels.
@@ -360,6 +365,7 @@ def bundle_adjust(rec: pycolmap.Reconstruction, options: MetricBAOptions | None 
         raise ValueError(f"unknown loss {o.loss!r}; use one of {sorted(_LOSSES)}")
     bo.ceres.loss_function_type = _LOSSES[o.loss]
     bo.ceres.loss_function_scale = o.loss_scale
+    bo.ceres.max_num_images_direct_sparse_cpu_solver = int(o.max_num_images_direct_sparse_solver)
     bo.ceres.solver_options.max_num_iterations = o.max_num_iterations
     bo.ceres.solver_options.num_threads = o.num_threads
     bo.ceres.solver_options.function_tolerance = o.function_tolerance
