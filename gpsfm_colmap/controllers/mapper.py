@@ -843,10 +843,7 @@ def reconstruct_partitioned(
             if pp_test is not None:
                 # The first cluster's principal-point test decides for the others and the
                 # merge (one test instead of one per cluster: the same cameras).
-                cluster_options = _with_principal_points(cluster_options, pp_test) if \
-                    pp_test["free"] else dataclasses.replace(cluster_options, metric_ba=(
-                        dataclasses.replace(cluster_options.metric_ba,
-                                            principal_point_min_images=0)))
+                cluster_options = _principal_points_decided(cluster_options, pp_test)
             if pool is not None:
                 finished = [1]
 
@@ -1260,6 +1257,15 @@ def _with_principal_points(options: MapperOptions, test: dict | None) -> MapperO
     return dataclasses.replace(options, metric_ba=dataclasses.replace(
         options.metric_ba, refine_principal_point=True,
         principal_point_camera_ids=tuple(sorted(test["camera_params"]))))
+
+
+def _principal_points_decided(options: MapperOptions, test: dict) -> MapperOptions:
+    """``options`` that carry a principal-point test's decision: the freed cameras refined,
+    or (fixed) no further test."""
+    if test["free"]:
+        return _with_principal_points(options, test)
+    return dataclasses.replace(options, metric_ba=dataclasses.replace(
+        options.metric_ba, principal_point_min_images=0))
 
 
 def metric_refinement_options(options: MapperOptions) -> MetricBAOptions:
