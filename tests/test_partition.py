@@ -277,3 +277,24 @@ def test_pool_survives_a_dead_worker():
     assert len(dead) <= 1 and all("worker" in out[k].error for k in dead)
     # the clusters the living worker ran: no model (the job has no data), and no error
     assert all(o.model is None and not o.error for k, o in out.items() if k not in dead)
+
+
+def test_pool_gives_up_a_cluster_whose_worker_hangs():
+    """A worker that stops answering (here: SIGSTOP) is killed after the timeout; its cluster
+    is given up (not run again), the others finish on the other worker."""
+    import signal
+
+    from gpsfm_colmap.controllers.cluster_pool import ClusterJob, ClusterPool, ClusterTask
+    from gpsfm_colmap.controllers.mapper import MapperOptions
+
+    job = ClusterJob(None, None, None, {}, None, frozenset(), 4)
+    tasks = [ClusterTask(k, np.arange(3), MapperOptions()) for k in range(1, 4)]
+    with ClusterPool(2, job) as pool:
+        pool.procs[0].send_signal(signal.SIGSTOP)
+        out = pool.run(tasks, timeout_s=20.0)
+        assert pool.procs[0].poll() is not None  # killed
+    assert sorted(out) == [1, 2, 3]
+    hung = [k for k, o in out.items() if o.error]
+    assert hung == [1] and "no answer within 20 s" in out[1].error
+    assert "worker process" not in out[1].error  # (which would run it again here)
+    assert all(o.model is None and not o.error for k, o in out.items() if k != 1)

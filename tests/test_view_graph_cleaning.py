@@ -13,7 +13,7 @@ from gpsfm_colmap.cli import main
 from gpsfm_colmap.controllers.view_graph_check import run_view_graph_check
 from gpsfm_colmap.errors import UserError
 from gpsfm_colmap.io.database import read_database
-from gpsfm_colmap.processors.view_graph_cleaning import clean_view_graph
+from gpsfm_colmap.processors.view_graph_cleaning import ViewGraphCleaningOptions, clean_view_graph
 from conftest import make_synthetic_database, sha256, shared_path
 
 MAXID = 2147483647
@@ -213,3 +213,41 @@ def test_mapper_judges_them_before_the_reconstruction(corrupted_db, tmp_path, re
     html = (tmp_path / "report" / "report.html").read_text()
     action = "removed" if remove else "down-weighted"
     assert f"the {len(suspects)} pair(s) the view-graph cleaning {action}" in html
+
+
+def test_triplet_jacobian_is_exact():
+    """The LM's Jacobian (Sampson distances by F, F by the cameras) against central
+    differences of the residuals."""
+    from gpsfm_colmap.processors import view_graph_cleaning as vgc
+
+    rng = np.random.default_rng(0)
+    m, K = 6, 9
+    theta = rng.normal(size=(m, 24))
+    Xa = [np.concatenate([rng.normal(size=(m, K, 2)), np.ones((m, K, 1))], 2) for _ in range(3)]
+    Xb = [np.concatenate([rng.normal(size=(m, K, 2)), np.ones((m, K, 1))], 2) for _ in range(3)]
+    px = rng.uniform(100, 200, size=(m, 3))
+    r, J = vgc._residuals_and_jacobian(theta, Xa, Xb, px)
+    assert np.array_equal(r, vgc._residuals(theta, Xa, Xb, px))
+    h = 1e-6
+    Jn = np.stack([(vgc._residuals(theta + h * e, Xa, Xb, px)
+                    - vgc._residuals(theta - h * e, Xa, Xb, px)) / (2 * h)
+                   for e in np.eye(24)], axis=2)
+    assert np.abs(J - Jn).max() < 1e-6 * np.abs(Jn).max()
+
+
+def test_threads_do_not_change_the_result(corrupted_db):
+    path, _ = corrupted_db
+    data = read_database(path)
+    one = clean_view_graph(data.pairs, data.keypoints, options=ViewGraphCleaningOptions(
+        num_threads=1))
+    from gpsfm_colmap.processors import view_graph_cleaning as vgc
+
+    chunk, vgc._CHUNK = vgc._CHUNK, 7   # several chunks on two threads
+    try:
+        two = clean_view_graph(data.pairs, data.keypoints, options=ViewGraphCleaningOptions(
+            num_threads=2))
+    finally:
+        vgc._CHUNK = chunk
+    assert one.scores == two.scores and one.num_triplets > 7
+    assert [(s.image_id1, s.image_id2) for s in one.suspects] == \
+        [(s.image_id1, s.image_id2) for s in two.suspects]

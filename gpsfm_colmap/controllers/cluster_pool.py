@@ -155,9 +155,12 @@ class ClusterPool:
                 p.stdout.close()
         self._tmp.cleanup()
 
-    def run(self, tasks: list[ClusterTask], on_done=None) -> dict[int, ClusterOutcome]:
+    def run(self, tasks: list[ClusterTask], on_done=None,
+            timeout_s: float | None = None) -> dict[int, ClusterOutcome]:
         """Every task on the first free worker; ``on_done(k, outcome)`` as each finishes.
-        Returns k -> outcome (a cluster whose worker died or failed has ``error`` set)."""
+        Returns k -> outcome (a cluster whose worker died or failed has ``error`` set).
+        ``timeout_s``: a worker that has not answered its task within it is killed (a hang:
+        a deadlock, a runaway solver) and its cluster given up, not run again."""
         import selectors
 
         todo = list(tasks)
@@ -167,11 +170,12 @@ class ClusterPool:
         for w, p in enumerate(self.procs):
             sel.register(p.stdout, selectors.EVENT_READ, w)
         try:
-            return self._run(todo, busy, out, sel, on_done)
+            return self._run(todo, busy, out, sel, on_done, timeout_s)
         finally:
             sel.close()
 
-    def _run(self, todo, busy, out, sel, on_done) -> dict[int, ClusterOutcome]:
+    def _run(self, todo, busy, out, sel, on_done, timeout_s) -> dict[int, ClusterOutcome]:
+        started: dict[int, float] = {}  # worker -> when its task was given
         def give(w: int) -> None:
             if not todo:
                 return
@@ -183,13 +187,29 @@ class ClusterPool:
                 self.procs[w].stdin.write(f"{t.k} {path}\n")
                 self.procs[w].stdin.flush()
                 busy[w] = t.k
+                started[w] = time.monotonic()
             except OSError:  # the worker is gone: the task goes to another one
                 todo.insert(0, t)
 
         for w in range(len(self.procs)):
             give(w)
         while busy:
-            for key, _ in sel.select():
+            wait = None
+            if timeout_s is not None:
+                wait = max(0.0, min(started[w] + timeout_s for w in busy) - time.monotonic())
+            events = sel.select(wait)
+            if timeout_s is not None:
+                for w in [w for w in busy if time.monotonic() - started[w] > timeout_s]:
+                    k = busy.pop(w)
+                    self.procs[w].kill()
+                    self.procs[w].wait()
+                    sel.unregister(self.procs[w].stdout)
+                    events = [(key, ev) for key, ev in events if key.data != w]
+                    out[k] = ClusterOutcome(error=f"no answer within {timeout_s:g} s (its "
+                                                  "worker was stopped)")
+                    if on_done:
+                        on_done(k, out[k])
+            for key, _ in events:
                 w = key.data
                 line = self.procs[w].stdout.readline()
                 if not line:  # the worker died

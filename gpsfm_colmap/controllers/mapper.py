@@ -226,6 +226,11 @@ class MapperOptions:
     #: ≤ 0: one per thread; 1: one after the other in this process.  The model does not
     #: depend on it (each cluster's random seed is its own), up to the threads' rounding.
     cluster_workers: int = 0
+    #: A cluster whose worker has not answered within this many seconds is given up (the
+    #: worker killed, the cluster's images placed by absolute pose like a failed cluster's);
+    #: a hang costs this long, not the run.  The slowest cluster measured (clusters of 30-32
+    #: images, 198 to 1008 images in all) took 40 s.  0: no limit.
+    cluster_timeout_s: float = 600.0
 
     def validate(self) -> None:
         checks = [
@@ -243,6 +248,7 @@ class MapperOptions:
              "filter_max_reproj_error must be positive"),
             (0 < self.suspect_weight <= 1, "suspect_weight must be in (0, 1]"),
             (0 < self.planar_weight <= 1, "planar_weight must be in (0, 1]"),
+            (self.cluster_timeout_s >= 0, "cluster_timeout_s must be 0 (no limit) or more"),
             (self.verification.max_epipolar_error_px > 0,
              "verify_max_epipolar_error must be positive"),
             (0 <= self.metric_ba.filter_min_tri_angle < 90,
@@ -570,6 +576,7 @@ def _with_threads(options: MapperOptions) -> MapperOptions:
             else options.efns)   # the numpy route's chunk threads were slower (docs/scale.md)
     return dataclasses.replace(
         options, num_threads=n, efns=efns,
+        view_graph_cleaning=dataclasses.replace(options.view_graph_cleaning, num_threads=n),
         metric_ba=dataclasses.replace(options.metric_ba, num_threads=n))
 
 
@@ -713,12 +720,15 @@ def reconstruct_component(
     data: DatabaseData, tracks: Tracks, graph: ViewGraph, F: dict[int, np.ndarray],
     options: MapperOptions, timer: StageTimer, database_copy: Path | None,
     down_weighted: frozenset = frozenset(), final_ba: bool = True,
+    unexplained_ok: bool = True,
 ) -> ModelResult | None:
     """One view-graph component, stage by stage:
 
     projective reconstruction -> self-calibration -> upgrade choice -> metric refinement
     -> verification (-> once more from every valid triplet when no upgrade explains the
     images or the model fails verification) -> final BA (plain least squares).
+    ``unexplained_ok=False``: None when no upgrade of the last attempt explains half of the
+    core observations (instead of going on with the best of them).
     """
     problem = component_problem(data, tracks, graph, F, options, down_weighted)
     attempts = projective_attempts(options)
@@ -727,7 +737,7 @@ def reconstruct_component(
     for attempt, projective_options in enumerate(attempts):
         last = attempt == len(attempts) - 1
         m = _attempt(problem, projective_options, graph, data, options, timer, database_copy,
-                     last)
+                     last and unexplained_ok)
         if m is not None:
             m.rebuilt_because = why
             if best is None or _agreement(m) > _agreement(best):
@@ -778,13 +788,15 @@ def reconstruct_cluster(
     logger.info("%s: %d images", label, len(image_ids))
     try:
         m = reconstruct_component(data, tracks, graph.subgraph(image_ids), F, options, timer,
-                                  database_copy, down_weighted, final_ba=False)
+                                  database_copy, down_weighted, final_ba=False,
+                                  unexplained_ok=False)
     except Exception as e:  # one cluster's failure leaves its images to the others
         logger.warning("%s failed: %s: %s", label, type(e).__name__, e,
                        exc_info=logger.isEnabledFor(logging.DEBUG))
         return None
     if m is None:
-        logger.warning("%s: no model; its images are left to the others' points", label)
+        logger.warning("%s: no model (or no upgrade explains half of its core observations); "
+                       "its images are left to the others' points", label)
         return None
     if not m.verified:
         logger.warning("%s: its model failed verification; not merged", label)
@@ -813,10 +825,17 @@ def reconstruct_partitioned(
                 "%d, %d shared with the neighbours)", graph.n_images, len(clusters),
                 "/".join(str(c.image_ids.size) for c in clusters),
                 options.partition.leaf_max_num_images, options.partition.image_overlap)
-    # One projective reconstruction per cluster: a cluster that no upgrade explains is not
-    # built again from every triplet (its images are placed by absolute pose on the merged
-    # clusters' points instead, as the metric stage places any image no triplet reached).
-    cluster_options = dataclasses.replace(options, projective_retry=False)
+    # One projective reconstruction per cluster, and of its upgrades self-calibration's and
+    # the largest consistently self-calibrating block's only: a cluster that neither explains
+    # is not built again from every triplet nor upgraded by a fixed focal length, and not used
+    # (its images are placed by absolute pose on the merged clusters' points, as the metric
+    # stage places any image no triplet reached).  Measured 2026-12-20 on the 198- and
+    # 495-image surveys, 29 of the 30 clusters came from those two upgrades (28 of them
+    # 0.02-0.05° in rotation from the truth, one 0.11°); the last one tried all eight others
+    # (18 s, twice its other stages) and came out 0.09-0.27° and 1.3-17 % in focal length
+    # off in three runs, each time verified by its own pairs.
+    cluster_options = dataclasses.replace(options, projective_retry=False,
+                                          max_upgrade_candidates=0)
     K = len(clusters)
     workers = min(options.num_threads if options.cluster_workers <= 0
                   else options.cluster_workers, K - 1)
@@ -856,7 +875,8 @@ def reconstruct_partitioned(
                     logger.info("clusters: %d/%d done (cluster %d: %s)", finished[0], K, k + 1,
                                 "a model" if outcome.model is not None else "no model")
                 outcomes = pool.run([ClusterTask(k, clusters[k].image_ids, cluster_options)
-                                     for k in range(1, K)], on_done=done)
+                                     for k in range(1, K)], on_done=done,
+                                    timeout_s=options.cluster_timeout_s or None)
                 for k, o in outcomes.items():
                     models[k] = o.model
                 # A cluster whose worker process died (killed for memory, a crash) runs here.

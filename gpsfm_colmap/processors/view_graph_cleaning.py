@@ -12,12 +12,13 @@ ones with the strongest pairs):
 1. the three measured F's (normalised coordinates, unit-norm blocks) are made consistent by the
    single-triplet ADMM of GPSfM (``estimators.admm.triplet_consistency``) and cameras are taken
    from the rank-6 result (Corollary 1: ``estimators.cameras.cameras_from_nview``);
-2. these cameras are refined by a batched Levenberg-Marquardt on the Sampson distances (px) of
-   up to ``matches_per_pair`` inlier matches of each of the three pairs, with a Cauchy loss of
-   scale ``max_error_px`` (robust: two right pairs keep their fit, a wrong third one is given
-   up).  The ADMM's Frobenius fit alone is not a usable test: F's that are ill-conditioned along
-   their epipoles (planar scenes: Strecha entry-P10) are far from consistent in that norm while
-   their matches are perfectly consistent;
+2. these cameras are refined by a batched Levenberg-Marquardt (exact Jacobian;
+   ``lm_iterations`` steps) on the Sampson distances (px) of up to ``matches_per_pair`` inlier
+   matches of each of the three pairs, with a Cauchy loss of scale ``max_error_px`` (robust:
+   two right pairs keep their fit, a wrong third one is given up).  The ADMM's Frobenius fit
+   alone is not a usable test: F's that are ill-conditioned along their epipoles (planar
+   scenes: Strecha entry-P10) are far from consistent in that norm while their matches are
+   perfectly consistent;
 3. per pair and triplet, the *explained fraction*: the share of its sampled matches within
    ``max_error_px`` (COLMAP's own RANSAC threshold, 4 px) of the consistent triplet's epipolar
    geometry.
@@ -36,7 +37,9 @@ before any suspect, and the suspects it needs are kept (``kept_for_connectivity`
 
 from __future__ import annotations
 
+import os
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -46,10 +49,11 @@ from scipy.sparse.csgraph import minimum_spanning_tree
 from ..estimators.admm import triplet_consistency
 from ..estimators.cameras import cameras_from_nview
 from ..log import logger
-from ..scene.nview import NViewMatrix, fundamental_from_cameras
+from ..scene.nview import NViewMatrix, skew
 from .triplet_cover import triangles
 
 _SLOTS = ((0, 1), (0, 2), (1, 2))
+_CHUNK = 1024  # triplets per batch (and per thread task)
 
 
 @dataclass
@@ -69,10 +73,17 @@ class ViewGraphCleaningOptions:
     #: Triplets per pair at most (those whose weakest pair is strongest are used first).
     max_triplets_per_pair: int = 30
     #: Single-triplet ADMM iterations (initialisation) and Levenberg-Marquardt iterations.
+    #: One step from the ADMM's cameras is the test as calibrated: measured 2026-12-20, a
+    #: converged fit (10 steps) bends to the wrong pairs too — castle-P30 5 suspects instead
+    #: of 63 (62 wrong by the ground truth), 1 of the 3 planted wrong pairs of the synthetic
+    #: test — while one step also flags 828 of the 3059 right pairs of the 198-image survey
+    #: (10 steps: 23); see the issue notes.
     admm_iterations: int = 30
     lm_iterations: int = 1
     #: IRLS rounds of the trust weighting (0: the plain median over the triplets).
     irls_iterations: int = 6
+    #: Threads for the triplets (-1: all cores; the mapper sets its ``num_threads``).
+    num_threads: int = 1
     #: Keep the suspects a spanning forest needs, so no image or component is cut off.
     keep_connected: bool = True
 
@@ -151,56 +162,124 @@ def _select_triplets(T: np.ndarray, edges: np.ndarray, weights: np.ndarray, n_ed
     return keep
 
 
-def _sampson(F: np.ndarray, Xa: np.ndarray, Xb: np.ndarray) -> np.ndarray:
-    """(m, K) signed Sampson distances of ``x_aᵀ F x_b = 0``; F (m, 3, 3), X (m, K, 3)."""
+def _sampson(F: np.ndarray, Xa: np.ndarray, Xb: np.ndarray, grad: bool = False):
+    """(m, K) signed Sampson distances of ``x_aᵀ F x_b = 0``; F (m, 3, 3), X (m, K, 3).
+
+    ``grad``: also their derivatives by the entries of F, (m, K, 9) row-major (exact: the
+    distance is ``x_aᵀ F x_b / ‖(F x_b)₁,₂, (Fᵀ x_a)₁,₂‖``); 0 where the distance is not
+    finite."""
     Fxb = Xb @ np.swapaxes(F, 1, 2)          # (m, K, 3) lines in a
     Ftxa = Xa @ F                            # (m, K, 3) lines in b
     num = np.einsum("mki,mki->mk", Xa, Fxb)
     den = np.sqrt(Fxb[..., 0] ** 2 + Fxb[..., 1] ** 2 + Ftxa[..., 0] ** 2 + Ftxa[..., 1] ** 2)
-    with np.errstate(divide="ignore", invalid="ignore"):
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         r = num / den
-    return np.where(np.isfinite(r), r, 1e6)
+        ok = np.isfinite(r)
+        if not grad:
+            return np.where(ok, r, 1e6)
+        # d num / dF_pq = xa_p xb_q;  d den / dF_pq = (l_p xb_q [p<2] + xa_p l'_q [q<2]) / den
+        D = np.zeros(F.shape[:1] + num.shape[1:] + (3, 3))
+        D[..., :2, :] = Fxb[..., :2, None] * Xb[..., None, :]
+        D[..., :, :2] += Xa[..., :, None] * Ftxa[..., None, :2]
+        G = (Xa[..., :, None] * Xb[..., None, :]) / den[..., None, None] \
+            - (num / den ** 3)[..., None, None] * D
+        G = np.where((ok & np.isfinite(G).all(axis=(2, 3)))[..., None, None], G, 0.0)
+    return np.where(ok, r, 1e6), G.reshape(G.shape[:2] + (9,))
+
+
+def _slot_fundamentals(theta: np.ndarray, derivatives: bool = False):
+    """(3, m, 3, 3) F of the slots (a,b), (a,c), (b,c) for cameras [I|0], P_b, P_c = theta
+    (m, 24: P_b, P_c row-major); NaN for a triplet whose cameras have a singular left 3×3.
+
+    ``derivatives``: also (3, m, 24, 9) their derivatives by theta, exact (no differences): with
+    ``V = A⁻ᵀ``, ``t = A⁻¹a`` and ``F_ij = V_i [t_i − t_j]× V_jᵀ``, ``dA⁻¹ = −A⁻¹ dA A⁻¹`` and
+    ``dt = A⁻¹(da − dA t)``.
+    """
+    m = len(theta)
+    A = np.zeros((m, 3, 3, 3))
+    a = np.zeros((m, 3, 3))
+    A[:, 0] = np.eye(3)
+    P = theta.reshape(m, 2, 3, 4)
+    A[:, 1:], a[:, 1:] = P[..., :3], P[..., 3]
+    bad = ~(np.abs(np.linalg.det(A[:, 1:])) > 1e-300).all(axis=1)
+    if bad.any():  # (a singular camera makes the batched inverse fail for all)
+        A[bad] = np.eye(3)
+    with np.errstate(all="ignore"):
+        Ainv = np.linalg.inv(A)                                        # (m, 3 cams, 3, 3)
+        t = np.einsum("mcij,mcj->mci", Ainv, a)
+        F = np.zeros((3, m, 3, 3))
+        dF = np.zeros((3, m, 24, 3, 3)) if derivatives else None
+        offset = (None, 0, 12)                                         # camera a is fixed
+        for s_, (i, j) in enumerate(_SLOTS):
+            Vi, Wj = np.swapaxes(Ainv[:, i], 1, 2), Ainv[:, j]
+            Su = skew(t[:, i] - t[:, j])
+            F[s_] = Vi @ Su @ Wj
+            if not derivatives:
+                continue
+            if offset[j] is not None:
+                o, L = offset[j], Vi @ Su
+                for r in range(3):
+                    col = Ainv[:, j, :, r]                             # (m, 3) column r of A_j⁻¹
+                    M1 = Vi @ skew(col) @ Wj
+                    dF[s_, :, o + 4 * r + 3] = -M1
+                    Lc = np.einsum("mij,mj->mi", L, col)
+                    for c in range(3):
+                        dF[s_, :, o + 4 * r + c] = (M1 * t[:, j, c, None, None]
+                                                    - Lc[:, :, None] * Ainv[:, j, c, None, :])
+            if offset[i] is not None:
+                o, R = offset[i], Su @ Wj
+                for r in range(3):
+                    col = Ainv[:, i, :, r]
+                    N1 = Vi @ skew(col) @ Wj
+                    dF[s_, :, o + 4 * r + 3] = N1
+                    Rc = np.einsum("mi,mij->mj", col, R)
+                    for c in range(3):
+                        dF[s_, :, o + 4 * r + c] = (-N1 * t[:, i, c, None, None]
+                                                    - Ainv[:, i, c, :, None] * Rc[:, None, :])
+    F[:, bad] = np.nan
+    if not derivatives:
+        return F
+    dF[:, bad] = 0.0
+    return F, dF.reshape(3, m, 24, 9)
 
 
 def _residuals(theta: np.ndarray, Xa: list, Xb: list, px: np.ndarray) -> np.ndarray:
     """(m, 3K) Sampson distances (px) of the three pairs for cameras [I|0], P_b, P_c = theta."""
-    m = len(theta)
-    P = np.zeros((m, 3, 3, 4))
-    P[:, 0, :, :3] = np.eye(3)
-    P[:, 1:] = theta.reshape(m, 2, 3, 4)
-    with np.errstate(all="ignore"):
-        try:
-            out = [_sampson(fundamental_from_cameras(P[:, a], P[:, b]), Xa[s], Xb[s])
-                   * px[:, s:s + 1] for s, (a, b) in enumerate(_SLOTS)]
-        except np.linalg.LinAlgError:  # a singular camera in the batch: one at a time
-            out = [np.stack([_residuals(theta[i:i + 1], [x[i:i + 1] for x in Xa],
-                                        [x[i:i + 1] for x in Xb], px[i:i + 1])[0]
-                             for i in range(m)])]
-            return out[0]
-    return np.concatenate(out, axis=1)
+    F = _slot_fundamentals(theta)
+    return np.concatenate([_sampson(F[s], Xa[s], Xb[s]) * px[:, s:s + 1] for s in range(3)],
+                          axis=1)
+
+
+def _residuals_and_jacobian(theta: np.ndarray, Xa: list, Xb: list, px: np.ndarray
+                            ) -> tuple[np.ndarray, np.ndarray]:
+    """(m, 3K) residuals as :func:`_residuals` and their Jacobian (m, 3K, 24), exact: the
+    Sampson distances' derivatives by the entries of F times F's by the camera parameters."""
+    F, dF = _slot_fundamentals(theta, derivatives=True)               # (3, m, 24, 9)
+    dF = np.where(np.isfinite(dF), dF, 0.0)
+    r, J = [], []
+    for s in range(3):
+        r_s, G = _sampson(F[s], Xa[s], Xb[s], grad=True)              # (m, K), (m, K, 9)
+        r.append(r_s * px[:, s:s + 1])
+        J.append((G @ np.swapaxes(dF[s], 1, 2)) * px[:, s, None, None])
+    return np.concatenate(r, axis=1), np.concatenate(J, axis=1)
 
 
 def _refine(theta: np.ndarray, Xa: list, Xb: list, px: np.ndarray, sigma: float,
             iterations: int) -> np.ndarray:
-    """Batched Levenberg-Marquardt (Cauchy loss, forward-difference Jacobian); (m, 3K) r."""
+    """Batched Levenberg-Marquardt (Cauchy loss of scale ``sigma``); (m, 3K) final residuals.
+    Each triplet steps on its own (its own damping), so the result of a triplet does not depend
+    on the others in the batch."""
     m, p = theta.shape
-    r = _residuals(theta, Xa, Xb, px)
 
     def cost(res: np.ndarray) -> np.ndarray:
         return np.log1p((res / sigma) ** 2).sum(axis=1)
 
+    r, J = _residuals_and_jacobian(theta, Xa, Xb, px)
     C = cost(r)
     lam = np.full(m, 1e-3)
     eye = np.eye(p)
-    for _ in range(iterations):
+    for it in range(iterations):
         w = 1.0 / (1.0 + (r / sigma) ** 2)
-        h = 1e-6 * np.maximum(1.0, np.abs(theta))                     # (m, p)
-        th = np.repeat(theta[:, None], p, axis=1) + h[:, :, None] * eye  # (m, p, p)
-        rep = lambda x: np.repeat(x, p, axis=0)  # noqa: E731
-        rp = _residuals(th.reshape(m * p, p), [rep(x) for x in Xa], [rep(x) for x in Xb],
-                        rep(px)).reshape(m, p, -1)
-        J = np.swapaxes((rp - r[:, None]) / h[:, :, None], 1, 2)      # (m, R, p)
-        J = np.where(np.isfinite(J), J, 0.0)
         Jw = J * w[..., None]
         A = np.swapaxes(Jw, 1, 2) @ J
         g = np.einsum("mkp,mk->mp", Jw, r)
@@ -218,6 +297,9 @@ def _refine(theta: np.ndarray, Xa: list, Xb: list, px: np.ndarray, sigma: float,
         better = Cn < C
         theta[better], r[better], C[better] = tn[better], rn[better], Cn[better]
         lam = np.clip(np.where(better, lam / 3.0, lam * 4.0), 1e-9, 1e9)
+        if it + 1 < iterations and better.any():  # a new Jacobian where a step was taken
+            J[better] = _residuals_and_jacobian(theta[better], [x[better] for x in Xa],
+                                                [x[better] for x in Xb], px[better])[1]
     return r
 
 
@@ -235,34 +317,44 @@ def triplet_explained_fractions(F_px: NViewMatrix, N: np.ndarray, Xa_px: np.ndar
         return np.zeros((0, 3))
     F_n = F_px.normalized(N)
     edges = F_px.triplet_edges(triplets)
-    _, B = triplet_consistency(F_n.triplet_matrices(triplets), options.admm_iterations,
-                               return_matrices=True)
-    P, ok = cameras_from_nview(B)                               # normalised frame (m, 3, 3, 4)
-    H = np.zeros((m, 4, 4))
-    H[:, :3] = P[:, 0]
-    H[:, 3, 3] = 1.0
-    ok &= np.abs(np.linalg.det(H)) > 1e-12
-    H[~ok] = np.eye(4)
-    P = P @ np.linalg.inv(H)[:, None]                           # P_a = [I | 0]
-    theta = P[:, 1:].reshape(m, 24)
-    theta /= np.maximum(np.linalg.norm(theta, axis=1, keepdims=True), 1e-300) / np.sqrt(2.0)
-    s = N[:, 0, 0]
-    Xa, Xb, px = [], [], np.zeros((m, 3))
-    for k, (a, b) in enumerate(_SLOTS):
-        va, vb = triplets[:, a], triplets[:, b]
-        Xa.append(Xa_px[edges[:, k]] @ np.swapaxes(N[va], 1, 2))
-        Xb.append(Xb_px[edges[:, k]] @ np.swapaxes(N[vb], 1, 2))
-        px[:, k] = 2.0 / (s[va] + s[vb])                         # px per normalised unit
-    frac = np.full((m, 3), np.nan)
+    T = F_n.triplet_matrices(triplets)
     K = Xa_px.shape[1]
-    chunk = 1024
-    for c0 in range(0, m, chunk):
-        sl = slice(c0, min(m, c0 + chunk))
-        r = _refine(theta[sl].copy(), [x[sl] for x in Xa], [x[sl] for x in Xb], px[sl],
-                    options.max_error_px, options.lm_iterations)
-        frac[sl] = (np.abs(r).reshape(-1, 3, K) <= options.max_error_px).mean(axis=2)
-    frac[~ok] = np.nan
-    return frac
+    s = N[:, 0, 0]
+
+    def explained(sl: slice) -> np.ndarray:
+        """(k, 3) of the triplets in ``sl`` (each triplet on its own: the chunking and the
+        threads do not change a result)."""
+        tri, ed = triplets[sl], edges[sl]
+        k = len(tri)
+        _, B = triplet_consistency(T[sl], options.admm_iterations, return_matrices=True)
+        P, ok = cameras_from_nview(B)                           # normalised frame (k, 3, 3, 4)
+        H = np.zeros((k, 4, 4))
+        H[:, :3] = P[:, 0]
+        H[:, 3, 3] = 1.0
+        ok &= np.abs(np.linalg.det(H)) > 1e-12
+        H[~ok] = np.eye(4)
+        P = P @ np.linalg.inv(H)[:, None]                       # P_a = [I | 0]
+        theta = P[:, 1:].reshape(k, 24)
+        theta /= np.maximum(np.linalg.norm(theta, axis=1, keepdims=True), 1e-300) / np.sqrt(2)
+        Xa, Xb, px = [], [], np.zeros((k, 3))
+        for j, (a, b) in enumerate(_SLOTS):
+            va, vb = tri[:, a], tri[:, b]
+            Xa.append(Xa_px[ed[:, j]] @ np.swapaxes(N[va], 1, 2))
+            Xb.append(Xb_px[ed[:, j]] @ np.swapaxes(N[vb], 1, 2))
+            px[:, j] = 2.0 / (s[va] + s[vb])                     # px per normalised unit
+        r = _refine(theta, Xa, Xb, px, options.max_error_px, options.lm_iterations)
+        frac = (np.abs(r).reshape(-1, 3, K) <= options.max_error_px).mean(axis=2)
+        frac[~ok] = np.nan
+        return frac
+
+    # numpy's batched eigh, solve and matmul release the GIL: chunks on threads use the cores.
+    chunks = [slice(c0, min(m, c0 + _CHUNK)) for c0 in range(0, m, _CHUNK)]
+    threads = min(len(chunks), (os.cpu_count() or 1) if options.num_threads <= 0
+                  else options.num_threads)
+    if threads > 1:
+        with ThreadPoolExecutor(threads, thread_name_prefix="cleaning") as pool:
+            return np.concatenate(list(pool.map(explained, chunks)))
+    return np.concatenate([explained(c) for c in chunks])
 
 
 def _weighted_median(values: np.ndarray, weights: np.ndarray) -> float:
