@@ -135,8 +135,18 @@ class MapperOptions:
     #: Ceres' relative function tolerance 1e-3: on the Strecha scenes the same rotations (to
     #: 1e-4 degrees) and focal lengths (to 1e-4 relative) as 1e-6, in a quarter of the
     #: iterations (the metric BA starts from cameras already refined on the core tracks).
+    #: The model's last BA (after the verification) is plain least squares, as COLMAP's
+    #: global BA: the robust rounds have filtered the outliers, and a Cauchy loss at 1 px
+    #: down-weights the inliers themselves where the noise is ~1 px.  Measured 2026-12-20
+    #: (rotation / position medians, ours with the Cauchy loss last → plain last; COLMAP's
+    #: incremental mapper): 198-image survey 0.0294° / 40.7 mm → 0.0278° / 38.6 mm (0.0281° /
+    #: 37.1); 495-image survey 0.0295° / 44.1 mm → 0.0276° / 43.3 mm (0.0274° / 42.6); the
+    #: Strecha scenes within ±4 % either way (fountain-P11 0.0448° / 2.41 mm → 0.0449° /
+    #: 2.51 mm, Herz-Jesus-P8 0.0316° / 3.71 → 0.0323° / 3.66, entry-P10 0.0532° / 10.03 →
+    #: 0.0525° / 10.05, castle-P30 0.0561° / 24.95 → 0.0561° / 24.85; the incremental
+    #: mapper's are 0.09–0.45° and 6–124 mm there).
     metric_ba: MetricBAOptions = field(
-        default_factory=lambda: MetricBAOptions(function_tolerance=1e-3))
+        default_factory=lambda: MetricBAOptions(function_tolerance=1e-3, final_loss="trivial"))
     #: The projective core runs on each image's this many longest tracks (0: all); every track
     #: is triangulated from the metric cameras afterwards.
     core_tracks_per_image: int = 1000

@@ -105,11 +105,9 @@ class MetricBAOptions:
     #: After the last round's filter, one more BA with this loss (e.g. "trivial": plain
     #: least squares, as COLMAP's global BA), then the filter once more; None (default) or
     #: the same as ``loss`` skips it (:func:`final_bundle_adjustment`; the mapper runs it once,
-    #: after the verification).  Measured 2026-12-15: "trivial" made the Strecha scenes worse
-    #: (fountain-P11 rotation median 0.236° → 0.239°, position 5.8 → 6.0 mm; entry-P10
-    #: position 21.4 → 21.9 mm; the incremental mapper: 0.2376°, 5.98 mm, 21.2 mm): real
-    #: residuals are not Gaussian after the filter, and the Cauchy loss at 1 px keeps
-    #: weighing them down.  On synthetic data with Gaussian noise it helps (issue #14).
+    #: after the verification, with "trivial": see MapperOptions.metric_ba for the figures).
+    #: Measured 2026-12-15, before the principal points were freed: "trivial" made the
+    #: Strecha scenes worse by 1-3 % (fountain-P11 rotation median 0.236° → 0.239°).
     final_loss: str | None = None
     #: Observations with a larger reprojection error (px) are removed after each BA.
     filter_max_reproj_error: float = 4.0
