@@ -237,6 +237,9 @@ _CLI_OPTIONS: list[tuple[str, str, str]] = [
     ("num_threads", "num_threads", "threads (-1: all cores)"),
     ("cluster_workers", "cluster_workers",
      "worker processes for a partitioned component's clusters (0: one per thread; 1: none)"),
+    ("cluster_timeout_s", "cluster_timeout_s",
+     "a cluster whose worker has not answered within this many seconds is given up "
+     "(0: no limit)"),
 ]
 
 

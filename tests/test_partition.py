@@ -274,7 +274,7 @@ def test_pool_survives_a_dead_worker():
         out = pool.run(tasks)
     assert sorted(out) == [1, 2, 3]
     dead = [k for k, o in out.items() if o.error]
-    assert len(dead) <= 1 and all("worker" in out[k].error for k in dead)
+    assert len(dead) <= 1 and all("worker" in out[k].error and out[k].retry for k in dead)
     # the clusters the living worker ran: no model (the job has no data), and no error
     assert all(o.model is None and not o.error for k, o in out.items() if k not in dead)
 
@@ -296,5 +296,5 @@ def test_pool_gives_up_a_cluster_whose_worker_hangs():
     assert sorted(out) == [1, 2, 3]
     hung = [k for k, o in out.items() if o.error]
     assert hung == [1] and "no answer within 20 s" in out[1].error
-    assert "worker process" not in out[1].error  # (which would run it again here)
+    assert not out[1].retry  # (a hang is not run again in the parent)
     assert all(o.model is None and not o.error for k, o in out.items() if k != 1)

@@ -65,6 +65,10 @@ class ClusterOutcome:
     model: Any = None  #: ModelResult | None
     times: dict = field(default_factory=dict)
     error: str = ""
+    #: The cluster was not run to its end through no fault of its own (its worker died: a
+    #: crash, killed for memory; or no worker was left) and may be run again in the parent.
+    #: Not after a timeout: what hung there may hang the parent too.
+    retry: bool = False
 
 
 def _strip(m: Any, folder: Path) -> Any:
@@ -176,6 +180,7 @@ class ClusterPool:
 
     def _run(self, todo, busy, out, sel, on_done, timeout_s) -> dict[int, ClusterOutcome]:
         started: dict[int, float] = {}  # worker -> when its task was given
+        timed_out = False
         def give(w: int) -> None:
             if not todo:
                 return
@@ -198,17 +203,6 @@ class ClusterPool:
             if timeout_s is not None:
                 wait = max(0.0, min(started[w] + timeout_s for w in busy) - time.monotonic())
             events = sel.select(wait)
-            if timeout_s is not None:
-                for w in [w for w in busy if time.monotonic() - started[w] > timeout_s]:
-                    k = busy.pop(w)
-                    self.procs[w].kill()
-                    self.procs[w].wait()
-                    sel.unregister(self.procs[w].stdout)
-                    events = [(key, ev) for key, ev in events if key.data != w]
-                    out[k] = ClusterOutcome(error=f"no answer within {timeout_s:g} s (its "
-                                                  "worker was stopped)")
-                    if on_done:
-                        on_done(k, out[k])
             for key, _ in events:
                 w = key.data
                 line = self.procs[w].stdout.readline()
@@ -217,7 +211,7 @@ class ClusterPool:
                     k = busy.pop(w, None)
                     if k is not None:
                         out[k] = ClusterOutcome(error=f"its worker process ended (exit "
-                                                      f"{self.procs[w].wait()})")
+                                                      f"{self.procs[w].wait()})", retry=True)
                         if on_done:
                             on_done(k, out[k])
                     continue
@@ -238,8 +232,19 @@ class ClusterPool:
                 if on_done:
                     on_done(k, o)
                 give(w)
-        for t in todo:  # every worker died
-            out[t.k] = ClusterOutcome(error="no worker process left")
+            # Then (after any answer that came in time was read) the workers past the limit.
+            for w in [w for w in busy if time.monotonic() - started[w] > (timeout_s or np.inf)]:
+                k = busy.pop(w)
+                timed_out = True
+                self.procs[w].kill()
+                self.procs[w].wait()
+                sel.unregister(self.procs[w].stdout)
+                out[k] = ClusterOutcome(error=f"no answer within {timeout_s:g} s (its worker "
+                                              "was killed)")
+                if on_done:
+                    on_done(k, out[k])
+        for t in todo:  # every worker died (or was killed)
+            out[t.k] = ClusterOutcome(error="no worker process left", retry=not timed_out)
             if on_done:
                 on_done(t.k, out[t.k])
         return out

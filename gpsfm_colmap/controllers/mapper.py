@@ -226,8 +226,9 @@ class MapperOptions:
     #: Threads (COLMAP's flag; ≤ 0: all cores): the projective BA's reduced camera system
     #: (numba kernel, BLAS for its Cholesky above 1,000 unknowns), EFNS's compiled route
     #: (pairs on threads: 0.46 → 0.27 ms a pair with 2) and pycolmap's bundle adjustment
-    #: (Ceres).  The view-graph cleaning and EFNS's numpy route (``GPSFM_NO_NUMBA=1``) stay on
-    #: one thread: a thread per chunk was no faster with 2 (docs/scale.md).  With more than
+    #: (Ceres) and the view-graph cleaning (chunks of triplets on threads: 1.9× with 2 at 495
+    #: images).  EFNS's numpy route (``GPSFM_NO_NUMBA=1``) stays on one thread: a thread per
+    #: chunk was no faster with 2 (docs/scale.md).  With more than
     #: one thread the model can differ between runs at rounding level (Ceres' threaded BA);
     #: ``num_threads = 1`` repeats exactly.
     num_threads: int = -1
@@ -236,10 +237,12 @@ class MapperOptions:
     #: ≤ 0: one per thread; 1: one after the other in this process.  The model does not
     #: depend on it (each cluster's random seed is its own), up to the threads' rounding.
     cluster_workers: int = 0
-    #: A cluster whose worker has not answered within this many seconds is given up (the
-    #: worker killed, the cluster's images placed by absolute pose like a failed cluster's);
-    #: a hang costs this long, not the run.  The slowest cluster measured (clusters of 30-32
-    #: images, 198 to 1008 images in all) took 40 s.  0: no limit.
+    #: A cluster whose worker has not answered within this many seconds (counted from when
+    #: the task was handed over, a fresh worker's start-up included) is given up: the worker
+    #: killed, the cluster's images placed by absolute pose like a failed cluster's, so a hang
+    #: costs this long, not the run.  The slowest cluster measured (clusters of 30-32 images,
+    #: 198 to 1008 images in all) took 40 s; raise it with ``--leaf_max_num_images``.  The
+    #: first cluster, which runs in this process, has no limit.  0: no limit.
     cluster_timeout_s: float = 600.0
 
     def validate(self) -> None:
@@ -730,15 +733,12 @@ def reconstruct_component(
     data: DatabaseData, tracks: Tracks, graph: ViewGraph, F: dict[int, np.ndarray],
     options: MapperOptions, timer: StageTimer, database_copy: Path | None,
     down_weighted: frozenset = frozenset(), final_ba: bool = True,
-    unexplained_ok: bool = True,
 ) -> ModelResult | None:
     """One view-graph component, stage by stage:
 
     projective reconstruction -> self-calibration -> upgrade choice -> metric refinement
     -> verification (-> once more from every valid triplet when no upgrade explains the
     images or the model fails verification) -> final BA (plain least squares).
-    ``unexplained_ok=False``: None when no upgrade of the last attempt explains half of the
-    core observations (instead of going on with the best of them).
     """
     problem = component_problem(data, tracks, graph, F, options, down_weighted)
     attempts = projective_attempts(options)
@@ -747,7 +747,7 @@ def reconstruct_component(
     for attempt, projective_options in enumerate(attempts):
         last = attempt == len(attempts) - 1
         m = _attempt(problem, projective_options, graph, data, options, timer, database_copy,
-                     last and unexplained_ok)
+                     last)
         if m is not None:
             m.rebuilt_because = why
             if best is None or _agreement(m) > _agreement(best):
@@ -798,15 +798,13 @@ def reconstruct_cluster(
     logger.info("%s: %d images", label, len(image_ids))
     try:
         m = reconstruct_component(data, tracks, graph.subgraph(image_ids), F, options, timer,
-                                  database_copy, down_weighted, final_ba=False,
-                                  unexplained_ok=False)
+                                  database_copy, down_weighted, final_ba=False)
     except Exception as e:  # one cluster's failure leaves its images to the others
         logger.warning("%s failed: %s: %s", label, type(e).__name__, e,
                        exc_info=logger.isEnabledFor(logging.DEBUG))
         return None
     if m is None:
-        logger.warning("%s: no model (or no upgrade explains half of its core observations); "
-                       "its images are left to the others' points", label)
+        logger.warning("%s: no model; its images are left to the others' points", label)
         return None
     if not m.verified:
         logger.warning("%s: its model failed verification; not merged", label)
@@ -835,17 +833,15 @@ def reconstruct_partitioned(
                 "%d, %d shared with the neighbours)", graph.n_images, len(clusters),
                 "/".join(str(c.image_ids.size) for c in clusters),
                 options.partition.leaf_max_num_images, options.partition.image_overlap)
-    # One projective reconstruction per cluster, and of its upgrades self-calibration's and
-    # the largest consistently self-calibrating block's only: a cluster that neither explains
-    # is not built again from every triplet nor upgraded by a fixed focal length, and not used
-    # (its images are placed by absolute pose on the merged clusters' points, as the metric
-    # stage places any image no triplet reached).  Measured 2026-12-20 on the 198- and
-    # 495-image surveys, 29 of the 30 clusters came from those two upgrades (28 of them
-    # 0.02-0.05° in rotation from the truth, one 0.11°); the last one tried all eight others
-    # (18 s, twice its other stages) and came out 0.09-0.27° and 1.3-17 % in focal length
-    # off in three runs, each time verified by its own pairs.
-    cluster_options = dataclasses.replace(options, projective_retry=False,
-                                          max_upgrade_candidates=0)
+    # One projective reconstruction per cluster: a cluster that no upgrade explains is not
+    # built again from every triplet (its images are placed by absolute pose on the merged
+    # clusters' points instead, as the metric stage places any image no triplet reached).
+    # All upgrade candidates are tried, and a cluster goes on with the best even when none
+    # explains half of its core observations: measured 2026-12-20, dropping such clusters
+    # instead (self-calibration's and the largest consistent block's upgrades only) lost 7 of
+    # the 42 clusters of the 1008-image survey, and 11 more could then not be merged (fewer
+    # than 4 images shared with the merged ones); a wrong cluster is the merge's to reject.
+    cluster_options = dataclasses.replace(options, projective_retry=False)
     K = len(clusters)
     workers = min(options.num_threads if options.cluster_workers <= 0
                   else options.cluster_workers, K - 1)
@@ -890,7 +886,7 @@ def reconstruct_partitioned(
                 for k, o in outcomes.items():
                     models[k] = o.model
                 # A cluster whose worker process died (killed for memory, a crash) runs here.
-                lost = sorted(k for k, o in outcomes.items() if "worker process" in o.error)
+                lost = sorted(k for k, o in outcomes.items() if o.retry)
             else:
                 lost = list(range(1, K))
             for k in progress(lost, "clusters", unit="cluster"):

@@ -85,7 +85,8 @@ def run_view_graph_check(database_path: str | os.PathLike,
                          options: ViewGraphCleaningOptions | None = None,
                          lock_timeout_s: float = 30.0) -> ViewGraphCleaningResult:
     """Find the suspect pairs of a database; with ``output_database_path``, write a copy of the
-    database without them.  The input is only read."""
+    database without them.  The input is only read.  Without ``options``: the defaults, on
+    all cores."""
     timeout = check_lock_timeout(lock_timeout_s)
     src = Path(database_path)
     if output_database_path is not None:
@@ -96,7 +97,8 @@ def run_view_graph_check(database_path: str | os.PathLike,
                         "feature matching first.")
     sizes = {i: (data.cameras[im.camera_id].width, data.cameras[im.camera_id].height)
              for i, im in data.images.items() if im.camera_id in data.cameras}
-    result = clean_view_graph(data.pairs, data.keypoints, sizes, options)
+    result = clean_view_graph(data.pairs, data.keypoints, sizes,
+                              options or ViewGraphCleaningOptions(num_threads=-1))
     result.image_names = {i: im.name for i, im in data.images.items()}
     if output_database_path is not None:
         removed = [(s.image_id1, s.image_id2) for s in result.suspects]

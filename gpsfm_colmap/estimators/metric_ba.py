@@ -103,9 +103,10 @@ class MetricBAOptions:
     #: Scale of the robust loss in pixels.
     loss_scale: float = 1.0
     #: After the last round's filter, one more BA with this loss (e.g. "trivial": plain
-    #: least squares, as COLMAP's global BA), then the filter once more; None (default) or
-    #: the same as ``loss`` skips it (:func:`final_bundle_adjustment`; the mapper runs it once,
-    #: after the verification, with "trivial": see MapperOptions.metric_ba for the figures).
+    #: least squares, as COLMAP's global BA), then the filter once more; None (this class's
+    #: default; the mapper sets "trivial") or the same as ``loss`` skips it
+    #: (:func:`final_bundle_adjustment`; the mapper runs it once, after the verification:
+    #: see MapperOptions.metric_ba for the figures).
     #: Measured 2026-12-15, before the principal points were freed: "trivial" made the
     #: Strecha scenes worse by 1-3 % (fountain-P11 rotation median 0.236° → 0.239°).
     final_loss: str | None = None
@@ -466,7 +467,7 @@ def _open_triangulator(rec: pycolmap.Reconstruction, database_path: str, o: Metr
 
 def final_bundle_adjustment(rec: pycolmap.Reconstruction, options: MetricBAOptions,
                             obs_manager: Any = None) -> dict | None:
-    """One BA with ``options.final_loss`` (plain least squares by default, as COLMAP's global
+    """One BA with ``options.final_loss`` (the mapper's: plain least squares, as COLMAP's global
     BA) and the filter once more, in place; None when there is nothing to adjust.  The
     robust rounds of :func:`metric_refinement` have removed the outliers by then."""
     if not options.final_loss or rec.num_points3D() == 0 or rec.num_reg_images() < 2:

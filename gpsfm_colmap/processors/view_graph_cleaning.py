@@ -72,13 +72,13 @@ class ViewGraphCleaningOptions:
     matches_per_pair: int = 32
     #: Triplets per pair at most (those whose weakest pair is strongest are used first).
     max_triplets_per_pair: int = 30
-    #: Single-triplet ADMM iterations (initialisation) and Levenberg-Marquardt iterations.
-    #: One step from the ADMM's cameras is the test as calibrated: measured 2026-12-20, a
-    #: converged fit (10 steps) bends to the wrong pairs too — castle-P30 5 suspects instead
-    #: of 63 (62 wrong by the ground truth), 1 of the 3 planted wrong pairs of the synthetic
-    #: test — while one step also flags 828 of the 3059 right pairs of the 198-image survey
-    #: (10 steps: 23); see the issue notes.
+    #: Single-triplet ADMM iterations (the cameras' start).
     admm_iterations: int = 30
+    #: Levenberg-Marquardt steps from there.  One step is the test as calibrated; measured
+    #: 2026-12-20, a converged fit (10 steps) bends to the wrong pairs too — castle-P30 5
+    #: suspects instead of 63 (62 wrong by the ground truth), 1 of the 3 planted wrong pairs of
+    #: the synthetic test — while one step also flags 828 of the 3059 right pairs of the
+    #: 198-image survey (10 steps: 23), down-weighted there.
     lm_iterations: int = 1
     #: IRLS rounds of the trust weighting (0: the plain median over the triplets).
     irls_iterations: int = 6
@@ -264,6 +264,13 @@ def _residuals_and_jacobian(theta: np.ndarray, Xa: list, Xb: list, px: np.ndarra
     return np.concatenate(r, axis=1), np.concatenate(J, axis=1)
 
 
+def _solve_or_zero(M: np.ndarray, g: np.ndarray) -> np.ndarray:
+    try:
+        return -np.linalg.solve(M, g)
+    except np.linalg.LinAlgError:
+        return np.zeros_like(g)
+
+
 def _refine(theta: np.ndarray, Xa: list, Xb: list, px: np.ndarray, sigma: float,
             iterations: int) -> np.ndarray:
     """Batched Levenberg-Marquardt (Cauchy loss of scale ``sigma``); (m, 3K) final residuals.
@@ -274,6 +281,8 @@ def _refine(theta: np.ndarray, Xa: list, Xb: list, px: np.ndarray, sigma: float,
     def cost(res: np.ndarray) -> np.ndarray:
         return np.log1p((res / sigma) ** 2).sum(axis=1)
 
+    if iterations <= 0:
+        return _residuals(theta, Xa, Xb, px)
     r, J = _residuals_and_jacobian(theta, Xa, Xb, px)
     C = cost(r)
     lam = np.full(m, 1e-3)
@@ -284,11 +293,11 @@ def _refine(theta: np.ndarray, Xa: list, Xb: list, px: np.ndarray, sigma: float,
         A = np.swapaxes(Jw, 1, 2) @ J
         g = np.einsum("mkp,mk->mp", Jw, r)
         D = np.maximum(np.einsum("mpp->mp", A), 1e-12)
+        M = A + lam[:, None, None] * (D[:, :, None] * eye)
         try:
-            delta = -np.linalg.solve(A + lam[:, None, None] * (D[:, :, None] * eye),
-                                     g[..., None])[..., 0]
-        except np.linalg.LinAlgError:
-            delta = np.zeros_like(theta)
+            delta = -np.linalg.solve(M, g[..., None])[..., 0]
+        except np.linalg.LinAlgError:  # one singular system: each on its own (no step there)
+            delta = np.stack([_solve_or_zero(M[i], g[i]) for i in range(m)])
         delta = np.where(np.isfinite(delta), delta, 0.0)
         tn = theta + delta
         tn /= np.linalg.norm(tn, axis=1, keepdims=True) / np.sqrt(2.0)
