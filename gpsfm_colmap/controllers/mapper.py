@@ -241,7 +241,7 @@ class MapperOptions:
     #: the task was handed over, a fresh worker's start-up included) is given up: the worker
     #: killed, the cluster's images placed by absolute pose like a failed cluster's, so a hang
     #: costs this long, not the run.  The slowest cluster measured (clusters of 30-32 images,
-    #: 198 to 1008 images in all) took 40 s; raise it with ``--leaf_max_num_images``.  The
+    #: 198 to 1008 images in all) took 40 s; raise it together with ``--leaf_max_num_images``.  The
     #: first cluster, which runs in this process, has no limit.  0: no limit.
     cluster_timeout_s: float = 600.0
 
