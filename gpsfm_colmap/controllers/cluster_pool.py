@@ -164,7 +164,8 @@ class ClusterPool:
         """Every task on the first free worker; ``on_done(k, outcome)`` as each finishes.
         Returns k -> outcome (a cluster whose worker died or failed has ``error`` set).
         ``timeout_s``: a worker that has not answered its task within it is killed (a hang:
-        a deadlock, a runaway solver) and its cluster given up, not run again."""
+        a deadlock, a runaway solver) and its cluster given up, not run again (None or 0:
+        no limit)."""
         import selectors
 
         todo = list(tasks)
@@ -179,6 +180,7 @@ class ClusterPool:
             sel.close()
 
     def _run(self, todo, busy, out, sel, on_done, timeout_s) -> dict[int, ClusterOutcome]:
+        timeout_s = timeout_s or None  # (0: no limit, as None)
         started: dict[int, float] = {}  # worker -> when its task was given
         timed_out = False
         def give(w: int) -> None:
@@ -233,7 +235,9 @@ class ClusterPool:
                     on_done(k, o)
                 give(w)
             # Then (after any answer that came in time was read) the workers past the limit.
-            for w in [w for w in busy if time.monotonic() - started[w] > (timeout_s or np.inf)]:
+            late = [] if timeout_s is None else [
+                w for w in busy if time.monotonic() - started[w] > timeout_s]
+            for w in late:
                 k = busy.pop(w)
                 timed_out = True
                 self.procs[w].kill()

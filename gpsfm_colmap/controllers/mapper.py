@@ -20,7 +20,8 @@ the stage sequence; each stage is one call, timed once, with a typed result)::
        -> metric ambiguity check (collinear centres)             metric_ambiguity
     -> a component of more than 32 images:                       reconstruct_partitioned
        overlapping clusters                                      processors.partition
-       -> each cluster as above (one projective reconstruction)  reconstruct_component
+       -> each cluster as above (one projective reconstruction)  cluster_stage
+          on worker processes; a dead worker's cluster here      controllers.cluster_pool
        -> merged by their shared images                          estimators.cluster_merge
        -> metric refinement of all, verification, final BA
     -> write OUT/0, OUT/1, ... (largest first, each complete or absent; a model that failed
@@ -315,6 +316,8 @@ class ModelResult:
     clusters: list | None = None
     #: The merge of the clusters (estimators.cluster_merge.MergedClusters).
     merge: Any = None
+    #: How the clusters were run (ClusterStageResult: worker failures, clusters run again).
+    cluster_stage: Any = None
     #: Written to / returned by ``reconstruct`` (False: it failed verification and
     #: ``write_unverified`` is off; its images are then in ``MapperResult.unplaced``).
     written: bool = True
@@ -812,27 +815,30 @@ def reconstruct_cluster(
     return m
 
 
-def reconstruct_partitioned(
-    data: DatabaseData, tracks: Tracks, graph: ViewGraph, F: dict[int, np.ndarray],
-    options: MapperOptions, timer: StageTimer, database_copy: Path | None,
-    down_weighted: frozenset = frozenset(),
-) -> ModelResult | None:
-    """A component too large for one projective frame, stage by stage:
+@dataclass
+class ClusterStageResult:
+    """What the clusters of a partitioned component gave (cluster_stage)."""
 
-    partition into overlapping clusters (processors.partition) -> each cluster as a component
-    of its own (reconstruct_component, without its final BA; a cluster whose model fails
-    verification is not used) -> merge by the shared images (estimators.cluster_merge) ->
-    metric refinement of the whole component from the merged cameras (images no merged
-    cluster placed: by absolute pose) -> verification -> final BA.
-    """
-    import pycolmap
+    #: One per cluster, in the partition's order: its verified model, or None.
+    models: list
+    #: The principal-point test that decided for all clusters (the first cluster's, else the
+    #: first cluster with one), or None.
+    principal_points: dict | None
+    #: Cluster index -> why its worker gave no answer (died, timed out), for the clusters
+    #: the pool did not finish.
+    worker_errors: dict = field(default_factory=dict)
+    #: The clusters run again in this process after their worker died.
+    rerun_here: list = field(default_factory=list)
 
-    with timer("partition"):
-        clusters = partition_view_graph(graph, options.partition)
-    logger.info("component of %d images cut into %d clusters of %s images (leaves of at most "
-                "%d, %d shared with the neighbours)", graph.n_images, len(clusters),
-                "/".join(str(c.image_ids.size) for c in clusters),
-                options.partition.leaf_max_num_images, options.partition.image_overlap)
+
+def cluster_stage(clusters: list, data: DatabaseData, tracks: Tracks, graph: ViewGraph,
+                  F: dict[int, np.ndarray], options: MapperOptions, timer: StageTimer,
+                  database_copy: Path | None, down_weighted: frozenset = frozenset()
+                  ) -> ClusterStageResult:
+    """Every cluster as a component of its own (reconstruct_cluster): the first here while
+    the worker processes start (controllers.cluster_pool), its principal-point decision for
+    the others, the others on the workers (or here, one after the other), a cluster whose
+    worker died run again here."""
     # One projective reconstruction per cluster: a cluster that no upgrade explains is not
     # built again from every triplet (its images are placed by absolute pose on the merged
     # clusters' points instead, as the metric stage places any image no triplet reached).
@@ -859,6 +865,8 @@ def reconstruct_partitioned(
             logger.warning("no worker processes (%s: %s); the clusters run one after the "
                            "other here", type(e).__name__, e)
     models: list[ModelResult | None] = [None] * K
+    errors: dict[int, str] = {}
+    rerun: list[int] = []
     try:
         with timer("clusters"):
             models[0] = reconstruct_cluster(0, clusters[0].image_ids, K, data, tracks, graph,
@@ -882,11 +890,13 @@ def reconstruct_partitioned(
                                 "a model" if outcome.model is not None else "no model")
                 outcomes = pool.run([ClusterTask(k, clusters[k].image_ids, cluster_options)
                                      for k in range(1, K)], on_done=done,
-                                    timeout_s=options.cluster_timeout_s or None)
+                                    timeout_s=options.cluster_timeout_s)
                 for k, o in outcomes.items():
                     models[k] = o.model
+                    if o.error:
+                        errors[k] = o.error
                 # A cluster whose worker process died (killed for memory, a crash) runs here.
-                lost = sorted(k for k, o in outcomes.items() if o.retry)
+                lost = rerun = sorted(k for k, o in outcomes.items() if o.retry)
             else:
                 lost = list(range(1, K))
             for k in progress(lost, "clusters", unit="cluster"):
@@ -904,6 +914,34 @@ def reconstruct_partitioned(
     if pp_test is None:  # the first cluster with a test (each tested itself)
         pp_test = next((m.principal_points for m in models
                         if m is not None and m.principal_points is not None), None)
+    return ClusterStageResult(models, pp_test, errors, rerun)
+
+
+def reconstruct_partitioned(
+    data: DatabaseData, tracks: Tracks, graph: ViewGraph, F: dict[int, np.ndarray],
+    options: MapperOptions, timer: StageTimer, database_copy: Path | None,
+    down_weighted: frozenset = frozenset(),
+) -> ModelResult | None:
+    """A component too large for one projective frame, stage by stage:
+
+    partition into overlapping clusters (processors.partition) -> each cluster as a component
+    of its own (cluster_stage: reconstruct_component without its final BA, on worker
+    processes; a cluster whose model fails verification is not used) -> merge by the shared
+    images (estimators.cluster_merge) -> metric refinement of the whole component from the
+    merged cameras (images no merged cluster placed: by absolute pose) -> verification ->
+    final BA.
+    """
+    import pycolmap
+
+    with timer("partition"):
+        clusters = partition_view_graph(graph, options.partition)
+    logger.info("component of %d images cut into %d clusters of %s images (leaves of at most "
+                "%d, %d shared with the neighbours)", graph.n_images, len(clusters),
+                "/".join(str(c.image_ids.size) for c in clusters),
+                options.partition.leaf_max_num_images, options.partition.image_overlap)
+    stage = cluster_stage(clusters, data, tracks, graph, F, options, timer, database_copy,
+                          down_weighted)
+    models, pp_test = stage.models, stage.principal_points
     if all(m is None for m in models):
         return None
     pycolmap.set_random_seed(int(options.seed))  # the merge's RANSAC and absolute poses:
@@ -948,7 +986,7 @@ def reconstruct_partitioned(
                                       metric_refinement_options(options), options)
     m = ModelResult(rec, problem.image_ids, _unplaced(proj, metric, check, problem.image_ids),
                     metric=metric, verification=check, principal_points=pp_test,
-                    clusters=models, merge=merged)
+                    clusters=models, merge=merged, cluster_stage=stage)
     with timer("final BA"):
         final_bundle_adjustment(rec, options.metric_ba)
     if rec.num_reg_images() < options.min_model_size:
