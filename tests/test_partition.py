@@ -198,7 +198,7 @@ def partitioned_run(tmp_path_factory):
 
     d = tmp_path_factory.mktemp("partitioned")
     truth = make_demo_database(d / "database.db", num_images=24, seed=0)
-    options = MapperOptions(cluster_workers=2, partition=PartitionOptions(
+    options = MapperOptions(cluster_workers=2, num_threads=2, partition=PartitionOptions(
         leaf_max_num_images=8, image_overlap=6))
     before = (d / "database.db").read_bytes()
     result = run_mapper(d / "database.db", options)
@@ -259,6 +259,45 @@ def test_clusters_in_this_process_give_the_same_model(partitioned_run):
         # the models' frames are the reference cluster's: the same cluster in both runs
         angle = np.degrees(np.arccos(np.clip((np.trace(Ra.T @ Rb) - 1) / 2, -1, 1)))
         assert angle < 0.05
+
+
+def test_clusters_are_the_same_from_run_to_run(partitioned_run, monkeypatch):
+    """Two workers of one thread each, and the first cluster here with one thread too: every
+    cluster's model is the same in a second run, to the last bit (several threads would sum
+    in an order of their own, and a marginal cluster's verification could flip: measured on
+    the 198-image survey, not on this small scene)."""
+    import tempfile
+    from pathlib import Path
+
+    from gpsfm_colmap.controllers import mapper
+    from gpsfm_colmap.controllers.demo import make_demo_database
+    from gpsfm_colmap.controllers.mapper import MapperOptions, run_mapper
+
+    threads_here = []
+    inner = mapper.reconstruct_cluster
+
+    def recording(k, image_ids, n, data, tracks, graph, F, options, *args):
+        threads_here.append((options.num_threads, options.metric_ba.num_threads,
+                             options.view_graph_cleaning.num_threads))
+        return inner(k, image_ids, n, data, tracks, graph, F, options, *args)
+
+    monkeypatch.setattr(mapper, "reconstruct_cluster", recording)
+    result, _ = partitioned_run
+    with tempfile.TemporaryDirectory() as d:
+        make_demo_database(Path(d) / "database.db", num_images=24, seed=0)
+        options = MapperOptions(cluster_workers=2, num_threads=2, partition=PartitionOptions(
+            leaf_max_num_images=8, image_overlap=6))
+        (m,) = run_mapper(Path(d) / "database.db", options).models
+    assert threads_here == [(1, 1, 1)]  # the first cluster, here, with a worker's one thread
+    (ref,) = result.models
+    for ca, cb in zip(m.clusters, ref.clusters, strict=True):
+        a, b = ca.reconstruction, cb.reconstruction
+        assert sorted(a.reg_image_ids()) == sorted(b.reg_image_ids())
+        assert a.num_points3D() == b.num_points3D()
+        for i in a.reg_image_ids():
+            pa, pb = a.image(i).cam_from_world(), b.image(i).cam_from_world()
+            assert np.array_equal(pa.rotation.quat, pb.rotation.quat)
+            assert np.array_equal(pa.translation, pb.translation)
 
 
 def test_pool_survives_a_dead_worker():

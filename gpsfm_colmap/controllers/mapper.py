@@ -869,9 +869,20 @@ def cluster_stage(clusters: list, data: DatabaseData, tracks: Tracks, graph: Vie
     rerun: list[int] = []
     try:
         with timer("clusters"):
-            models[0] = reconstruct_cluster(0, clusters[0].image_ids, K, data, tracks, graph,
-                                            F, cluster_options, timer, database_copy,
-                                            down_weighted)
+            # The first cluster runs with a worker's threads, not all of them: with several
+            # threads Ceres and numba sum in an order of their own, and its principal-point
+            # decision (for every cluster) and a marginal cluster's verification could change
+            # from run to run (measured 2026-12-21 on the 198-image survey: cluster 2 or
+            # cluster 5 failed, rotation median 0.0263-0.0278 deg).  Single-threaded, every
+            # cluster's model is the same whoever runs it.
+            first_options = cluster_options if pool is None else _with_threads(
+                dataclasses.replace(cluster_options, num_threads=pool.job.threads))
+            try:
+                models[0] = reconstruct_cluster(0, clusters[0].image_ids, K, data, tracks,
+                                                graph, F, first_options, timer,
+                                                database_copy, down_weighted)
+            finally:
+                set_num_threads(options.num_threads)  # numba's pool is the process's
             pp_test = models[0].principal_points if models[0] is not None else None
             if pp_test is not None:
                 # The first cluster's principal-point test decides for the others and the
@@ -899,10 +910,16 @@ def cluster_stage(clusters: list, data: DatabaseData, tracks: Tracks, graph: Vie
                 lost = rerun = sorted(k for k, o in outcomes.items() if o.retry)
             else:
                 lost = list(range(1, K))
-            for k in progress(lost, "clusters", unit="cluster"):
-                models[k] = reconstruct_cluster(k, clusters[k].image_ids, K, data, tracks,
-                                                graph, F, cluster_options, timer,
-                                                database_copy, down_weighted)
+            if pool is not None:  # (the model a worker would have made)
+                cluster_options = _with_threads(dataclasses.replace(
+                    cluster_options, num_threads=pool.job.threads))
+            try:
+                for k in progress(lost, "clusters", unit="cluster"):
+                    models[k] = reconstruct_cluster(k, clusters[k].image_ids, K, data, tracks,
+                                                    graph, F, cluster_options, timer,
+                                                    database_copy, down_weighted)
+            finally:
+                set_num_threads(options.num_threads)
     except BaseException:
         if pool is not None:  # the run is abandoned (an error, Ctrl-C): end them at once
             pool.close(kill=True)
