@@ -13,6 +13,13 @@ over every observation after BA, wall seconds of the core — with the paper's G
 best other method's beside them when the file stem (underscores as spaces) is a row of
 ``paper_table1.csv`` (looked up beside the first file, then in ../shared/data/olsson).  ``--csv``
 writes exactly the five columns.  ``--sigma`` adds the final mean σ7/σ6 and the time per stage.
+
+Before the table the first file runs once untimed (``--no-warmup``: not): numba loads its
+compiled kernels from its disk cache in the first call of a process (~0.5 s, once; the first
+run after installing compiles them, up to a minute), which is not the method's time.  The
+warm-up's seconds are printed as a ``#`` line, so the cold figure is on record too.
+``--repeat N`` runs each file N times and reports the fastest (the least disturbed by other
+work on the machine; every run gives the same reconstruction), with the median in a ``#`` line.
 """
 
 from __future__ import annotations
@@ -102,6 +109,10 @@ def main(argv: list[str] | None = None) -> int:
                     help="Huber threshold(s) of the projective BA in pixels (default: "
                          f"{ProjectiveOptions().loss_scale_px}); several run a continuation; "
                          "0.1 is the paper's own loss")
+    ap.add_argument("--repeat", type=int, default=1,
+                    help="runs per file; the fastest is reported (default 1)")
+    ap.add_argument("--no-warmup", action="store_true",
+                    help="time the first file cold (numba's kernels loaded within its seconds)")
     ap.add_argument("-v", "--verbose", action="store_true")
     args = ap.parse_args(argv)
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING,
@@ -123,12 +134,23 @@ def main(argv: list[str] | None = None) -> int:
             options.loss_scale_px = tuple(args.huber_px)
         for k, f in enumerate(args.files):
             data = load_olsson(f)
+            if k == 0 and not args.no_warmup:
+                cold = projective_reconstruction(
+                    data["F_hat"], data["weights"], data["obs_view"], data["obs_track"],
+                    data["obs_xy"], data["n_views"], options=options)
+                print(f"# warm-up, untimed: {f.stem} cold {cold.times['total']:.2f} s (numba "
+                      "loads its kernels once per process)", flush=True)
             if k == 0:
                 print(head, flush=True)
             name = f.stem.replace("_", " ")
-            res = projective_reconstruction(
+            runs = [projective_reconstruction(
                 data["F_hat"], data["weights"], data["obs_view"], data["obs_track"],
                 data["obs_xy"], data["n_views"], options=options)
+                for _ in range(max(1, args.repeat))]
+            res = min(runs, key=lambda r: r.times["total"])
+            if len(runs) > 1:
+                print(f"# {name}: {len(runs)} runs, median "
+                      f"{np.median([r.times['total'] for r in runs]):.2f} s", flush=True)
             e = res.obs_residual_px
             n_used = int(np.isfinite(e).sum())
             if n_used < len(e):
