@@ -237,6 +237,9 @@ class MapperOptions:
     #: side by side (controllers.cluster_pool; each with num_threads / workers threads);
     #: ≤ 0: one per thread; 1: one after the other in this process.  The model does not
     #: depend on it (each cluster's random seed is its own), up to the threads' rounding.
+    #: The first cluster runs here with a worker's threads too: with one thread a worker
+    #: (the default when there are more clusters than cores), every cluster's model is the
+    #: same from run to run.
     cluster_workers: int = 0
     #: A cluster whose worker has not answered within this many seconds (counted from when
     #: the task was handed over, a fresh worker's start-up included) is given up: the worker
@@ -1262,9 +1265,9 @@ def choose_upgrade(problem: ComponentProblem, proj, sc, data: DatabaseData,
         choice.candidates.append(c)
         if not sc.reliable:
             logger.info("upgrade candidate %d (%s%s): %d of %d core observations within %.0f "
-                        "px after a metric BA", k, cand.method,
+                        "px after a metric BA (%d iterations, %.2f s)", k, cand.method,
                         f", a block of {reg.size} images" if c.block else "", c.explained,
-                        c.core_observations, threshold)
+                        c.core_observations, threshold, pre["iterations"], pre["seconds"])
         share = c.explained / max(c.core_observations, 1)
         if share > best_share:
             choice.chosen, choice.K, choice.R, choice.t, choice.core_ba = k, K, R, t, pre
