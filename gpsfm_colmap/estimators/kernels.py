@@ -451,72 +451,75 @@ def schur_back_substitute(Qh: np.ndarray, Vinv: np.ndarray, g_p: np.ndarray, X: 
 # ADMM (admm.py): the rank-6 projection of every triplet matrix, eqs. (9)-(10).
 
 
-def _compile_rank6_step():
+def _compile_admm():
     _efns_kernels()   # binds the module global _efns_jacobi_eigh used below
     nb = _numba
+    # the helper is a module global, not a closure cell (numba's on-disk cache; _compile_efns)
+    global _admm_project, _admm_scratch
+    jit = nb.njit(cache=True, nogil=True, fastmath={"contract"})
 
-    @nb.njit(cache=True, nogil=True, fastmath={"contract"})
-    def kernel(T, Gamma, V, warm, B, sums):  # pragma: no cover - compiled
-        m = T.shape[0]
-        for k in range(m):
-            A = np.empty((9, 9))
-            A0 = np.empty((9, 9))
-            S = np.empty((9, 9))
-            lam = np.empty(9)
+    @jit
+    def _admm_scratch():  # pragma: no cover - compiled
+        """_admm_project's work arrays: A, S (9, 9), lam (9,), used (9,), small (3,)."""
+        return (np.empty((9, 9)), np.empty((9, 9)), np.empty(9), np.empty(9, np.bool_),
+                np.empty(3, np.int64))
+
+    @jit
+    def _admm_project(A0, A, lam, V, warm, S, used, small, B):  # pragma: no cover - compiled
+        """B = the nearest rank-6 matrix of the symmetric 9×9 A0 (project_rank6 of the numpy
+        route: its three eigenvalues of smallest |λ| removed); V its eigenvectors (warm: V
+        holds a nearby matrix's), A, lam, S, used, small scratch."""
+        for i in range(9):
+            for j in range(9):
+                A[i, j] = A0[i, j]
+        _efns_jacobi_eigh(A, lam, V, warm, S)
+        for i in range(9):
+            used[i] = False
+        for s in range(3):
+            best = -1
+            for i in range(9):
+                if not used[i] and (best < 0 or abs(lam[i]) < abs(lam[best])):
+                    best = i
+            used[best] = True
+            small[s] = best
+        for i in range(9):
+            for j in range(9):
+                b = A0[i, j]
+                for s in range(3):
+                    c = small[s]
+                    b -= lam[c] * V[i, c] * V[j, c]
+                B[i, j] = b
+
+    @jit
+    def step(T, Gamma, V, warm, B, sums):  # pragma: no cover - compiled
+        A, S, lam, used, small = _admm_scratch()
+        A0 = np.empty((9, 9))
+        for k in range(T.shape[0]):
             for i in range(9):
                 for j in range(9):
                     A0[i, j] = T[k, i, j] - Gamma[k, i, j]
-                    A[i, j] = A0[i, j]
-            Vk = V[k]
-            _efns_jacobi_eigh(A, lam, Vk, warm, S)
-            # the three eigenvalues of smallest |λ| (project_rank6 of the numpy route)
-            small = np.empty(3, np.int64)
-            used = np.zeros(9, np.bool_)
-            for s in range(3):
-                best = -1
-                for i in range(9):
-                    if not used[i] and (best < 0 or abs(lam[i]) < abs(lam[best])):
-                        best = i
-                used[best] = True
-                small[s] = best
+            _admm_project(A0, A, lam, V[k], warm, S, used, small, B[k])
             r2 = 0.0
             t2 = 0.0
             for i in range(9):
                 for j in range(9):
-                    b = A0[i, j]
-                    for s in range(3):
-                        c = small[s]
-                        b -= lam[c] * Vk[i, c] * Vk[j, c]
-                    B[k, i, j] = b
-                    r = b - T[k, i, j]
+                    r = B[k, i, j] - T[k, i, j]
                     Gamma[k, i, j] += r
                     r2 += r * r
                     t2 += T[k, i, j] * T[k, i, j]
             sums[k, 0] = r2
             sums[k, 1] = t2
 
-    return kernel
-
-
-def _compile_triplet_admm():
-    _efns_kernels()   # binds the module global _efns_jacobi_eigh used below
-    nb = _numba
-
-    @nb.njit(cache=True, nogil=True, fastmath={"contract"})
-    def kernel(T_hat, iterations, alpha, tol, min_iterations, cold_every, c_out,
-               B_out):  # pragma: no cover - compiled
-        m = T_hat.shape[0]
+    @jit
+    def triplet(T_hat, iterations, alpha, tol, min_iterations, cold_every, c_out,
+                B_out):  # pragma: no cover - compiled
+        A, S, lam, used, small = _admm_scratch()
         T = np.empty((9, 9))
         Tn = np.empty((9, 9))
         G = np.empty((9, 9))
-        A = np.empty((9, 9))
         A0 = np.empty((9, 9))
-        S = np.empty((9, 9))
         V = np.empty((9, 9))
-        lam = np.empty(9)
-        used = np.empty(9, np.bool_)
-        small = np.empty(3, np.int64)
-        for k in range(m):
+        for k in range(T_hat.shape[0]):
             B = B_out[k]
             for i in range(9):
                 for j in range(9):
@@ -539,26 +542,11 @@ def _compile_triplet_admm():
                 for i in range(9):
                     for j in range(9):
                         A0[i, j] = Tn[i, j] - G[i, j]
-                        A[i, j] = A0[i, j]
-                _efns_jacobi_eigh(A, lam, V, (it - 1) % cold_every != 0, S)
-                for i in range(9):
-                    used[i] = False
-                for s in range(3):
-                    best = -1
-                    for i in range(9):
-                        if not used[i] and (best < 0 or abs(lam[i]) < abs(lam[best])):
-                            best = i
-                    used[best] = True
-                    small[s] = best
+                _admm_project(A0, A, lam, V, (it - 1) % cold_every != 0, S, used, small, B)
                 r2 = 0.0
                 for i in range(9):
                     for j in range(9):
-                        b = A0[i, j]
-                        for s in range(3):
-                            c = small[s]
-                            b -= lam[c] * V[i, c] * V[j, c]
-                        B[i, j] = b
-                        r = b - Tn[i, j]
+                        r = B[i, j] - Tn[i, j]
                         G[i, j] += r
                         r2 += r * r
                         T[i, j] = Tn[i, j]
@@ -572,7 +560,11 @@ def _compile_triplet_admm():
                     c2 += d * d
             c_out[k] = np.sqrt(c2)
 
-    return kernel
+    return step, triplet
+
+
+def _admm_kernels():
+    return _kernel("admm", _compile_admm, "the ADMM projections")
 
 
 def triplet_admm(T_hat: np.ndarray, iterations: int, alpha: float, tol: float,
@@ -582,7 +574,7 @@ def triplet_admm(T_hat: np.ndarray, iterations: int, alpha: float, tol: float,
     Returns (c (m,), B (m, 9, 9)); None without numba."""
     if not available():
         return None
-    fn = _kernel("triplet_admm", _compile_triplet_admm, "the single-triplet ADMM")
+    _, fn = _admm_kernels()
     T_hat = np.ascontiguousarray(T_hat, dtype=np.float64)
     c = np.empty(len(T_hat))
     B = np.empty_like(T_hat)
@@ -602,7 +594,7 @@ def rank6_step(T: np.ndarray, Gamma: np.ndarray, V: np.ndarray, warm: bool, B: n
     without numba."""
     if not available():
         return None
-    fn = _kernel("rank6_step", _compile_rank6_step, "the ADMM projection")
+    fn, _ = _admm_kernels()
     sums = np.empty((len(T), 2))
     fn(T, Gamma, V, bool(warm), B, sums)
     return sums
