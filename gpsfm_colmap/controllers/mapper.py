@@ -873,10 +873,11 @@ def cluster_stage(clusters: list, data: DatabaseData, tracks: Tracks, graph: Vie
     try:
         with timer("clusters"):
             # The first cluster runs with a worker's threads, not all of them: with several
-            # threads Ceres and numba sum in an order of their own, and its principal-point
-            # decision (for every cluster) and a marginal cluster's verification could change
-            # from run to run (measured 2026-12-21 on the 198-image survey: cluster 2 or
-            # cluster 5 failed, rotation median 0.0263-0.0278 deg).  Single-threaded, every
+            # threads Ceres and numba sum in an order of their own, so its model and its
+            # principal-point decision (for every cluster) changed from run to run (measured
+            # 2026-12-21 on the 198-image survey: 31,382 / 31,380 / 31,376 points in three
+            # runs, its first upgrade candidate explaining 18,248 or 18,240 observations; a
+            # marginal cluster's verification can tip on less).  Single-threaded, every
             # cluster's model is the same whoever runs it.
             first_options = cluster_options if pool is None else _with_threads(
                 dataclasses.replace(cluster_options, num_threads=pool.job.threads))

@@ -201,7 +201,9 @@ def triplet_consistency(F_hat_T: np.ndarray, iterations: int = 1000, alpha: floa
     independent, so they run batched; a triplet leaves the batch once its relative primal and
     dual residuals are below ``tol`` (``c_k`` needs only a few significant digits).
     ``return_matrices``: also return the rank-6 projections B_k (m, 9, 9) of the final F̃_τ(k)
-    (consistent 3-view matrices: cameras by Corollary 1).
+    (consistent 3-view matrices: cameras by Corollary 1).  With numba each triplet runs in
+    one compiled pass (``kernels.triplet_admm``, the same iterations); this batched numpy loop
+    is the fallback.
     """
     T_hat = np.asarray(F_hat_T, dtype=np.float64)
     m = len(T_hat)
@@ -214,24 +216,16 @@ def triplet_consistency(F_hat_T: np.ndarray, iterations: int = 1000, alpha: floa
     Gamma = np.zeros_like(T)
     active = np.arange(m)
     off = np.kron(1 - np.eye(3), np.ones((3, 3)))                     # zero diagonal blocks
-    # the compiled projection's eigenvectors (warm starts from one iteration to the next)
-    V = np.empty((m, 9, 9)) if m and kernels.available() else None
     for it in range(1, iterations + 1):
         if len(active) == 0:
             break
         Ta, Ba, Ga, Ha = T[active], B[active], Gamma[active], T_hat[active]
         Z = Ba + Ga
         Tn = ((Z + Z.transpose(0, 2, 1)) / 2 + alpha * Ha) / (1 + alpha) * off
-        if V is not None:
-            Va = V[active]
-            sums = kernels.rank6_step(Tn, Ga, Va, it % _COLD_EVERY != 1, Ba)
-            V[active] = Va
-            r2, nrm = sums[:, 0], sums[:, 1]
-        else:
-            Ba = project_rank6(Tn - Ga)
-            R = Ba - Tn
-            Ga = Ga + R
-            r2, nrm = (R ** 2).sum(axis=(1, 2)), (Tn ** 2).sum(axis=(1, 2))
+        Ba = project_rank6(Tn - Ga)
+        R = Ba - Tn
+        Ga = Ga + R
+        r2, nrm = (R ** 2).sum(axis=(1, 2)), (Tn ** 2).sum(axis=(1, 2))
         primal = np.sqrt(r2 / nrm)
         dual = np.sqrt(((Tn - Ta) ** 2).sum(axis=(1, 2)) / nrm)
         T[active], B[active], Gamma[active] = Tn, Ba, Ga
