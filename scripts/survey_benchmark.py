@@ -229,7 +229,10 @@ def main(argv=None) -> int:
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--images", type=int, nargs="+", default=[50], help="survey sizes N")
     ap.add_argument("--strip", action="store_true", help="one straight flight line (corridor)")
-    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--seed", type=int, nargs="+", default=[0],
+                    help="survey seed(s); every N runs on a survey of each (with several, the "
+                         "medians over the surveys of our ratios to the incremental mapper "
+                         "are printed too: rounding alone moves one survey's medians 3-5 %%)")
     ap.add_argument("--csv", type=Path, default=None)
     ap.add_argument("--keep", type=Path, default=None,
                     help="keep databases, truth, models and logs under this folder")
@@ -281,13 +284,13 @@ def main(argv=None) -> int:
         root = Path(tmp.name)
     rows, all_results = [], []
     try:
-        for n in args.images:
-            tag = f"{'strip' if args.strip else 'grid'}_N{n}_s{args.seed}"
+        for seed, n in ((s, n) for s in args.seed for n in args.images):
+            tag = f"{'strip' if args.strip else 'grid'}_N{n}_s{seed}"
             work = root / tag
             if work.exists():
                 shutil.rmtree(work)
             work.mkdir(parents=True)
-            cfg = SurveyConfig(n_images=n, strip=args.strip, seed=args.seed,
+            cfg = SurveyConfig(n_images=n, strip=args.strip, seed=seed,
                                focal_prior=args.focal_prior,
                                descriptors=not args.no_descriptors,
                                planar_check=not args.no_planar_check)
@@ -311,7 +314,7 @@ def main(argv=None) -> int:
                       + (f"  [{r['error']}]" if r.get("error") else ""),
                       file=sys.stderr, flush=True)
             rows.append(_csv_row(cfg, stats, res))
-            all_results.append({"stats": stats, "results": res})
+            all_results.append({"stats": stats, "results": res, "seed": seed})
             if args.keep:
                 (work / "results.json").write_text(json.dumps(
                     {"stats": stats, "results": res}, indent=1, default=float))
@@ -367,14 +370,15 @@ def _csv_row(cfg: SurveyConfig, stats: dict, res: dict) -> dict:
 
 
 def _print_table(all_results: list, strip: bool) -> None:
-    hdr = ["N", "pairs", "obs", "mapper", "exit", "seconds", "ratio", "reg", "rot_med",
+    hdr = ["N", "seed", "pairs", "obs", "mapper", "exit", "seconds", "ratio", "reg", "rot_med",
            "rot_max", "pos_med", "pos_max", "peak_MB"]
     lines = [hdr]
     for item in all_results:
         st, res = item["stats"], item["results"]
         inc = res.get("incremental", {}).get("seconds")
         for name, r in res.items():
-            lines.append([str(st["images"]), str(st["verified_pairs"]), str(st["observations"]),
+            lines.append([str(st["images"]), str(item.get("seed", "")), str(st["verified_pairs"]),
+                          str(st["observations"]),
                           name, str(r["exit"]), f"{r['seconds']:.1f}",
                           f"{r['seconds'] / inc:.2f}" if inc else "nan",
                           f"{r['registered']}/{st['images']}", _fmt(r["rot_median_deg"], 3),
@@ -389,8 +393,28 @@ def _print_table(all_results: list, strip: bool) -> None:
     for item in all_results:
         ours = item["results"].get("ours")
         if ours and ours["stages"]:
-            print(f"# N={item['stats']['images']} ours per stage: " + ", ".join(
-                f"{k} {v:.1f} s" for k, v in ours["stages"].items()))
+            print(f"# N={item['stats']['images']} seed {item.get('seed')} ours per stage: "
+                  + ", ".join(f"{k} {v:.1f} s" for k, v in ours["stages"].items()))
+    _print_over_surveys(all_results)
+
+
+def _print_over_surveys(all_results: list) -> None:
+    """Per N surveyed with several seeds: the median (min-max) over the surveys of our time,
+    rotation and position medians over the incremental mapper's."""
+    by_n: dict[int, list] = {}
+    for item in all_results:
+        res = item["results"]
+        if "ours" in res and "incremental" in res:
+            by_n.setdefault(item["stats"]["images"], []).append(res)
+    for n, runs in by_n.items():
+        if len(runs) < 2:
+            continue
+        parts = []
+        for label, key in (("time", "seconds"), ("rotation", "rot_median_deg"),
+                           ("position", "pos_median")):
+            q = np.array([r["ours"][key] / r["incremental"][key] for r in runs], float)
+            parts.append(f"{label} {np.nanmedian(q):.2f}x ({np.nanmin(q):.2f}-{np.nanmax(q):.2f})")
+        print(f"# N={n} over {len(runs)} surveys, ours / incremental: " + ", ".join(parts))
 
 
 if __name__ == "__main__":
