@@ -97,6 +97,13 @@ def _num(s: str | None) -> float:
         return float("nan")
 
 
+def _run(data: dict, options: ProjectiveOptions):
+    """The projective core on one loaded file (what the seconds column times)."""
+    return projective_reconstruction(data["F_hat"], data["weights"], data["obs_view"],
+                                     data["obs_track"], data["obs_xy"], data["n_views"],
+                                     options=options)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("files", nargs="+", type=Path, help="Olsson-format .mat files")
@@ -135,18 +142,13 @@ def main(argv: list[str] | None = None) -> int:
         for k, f in enumerate(args.files):
             data = load_olsson(f)
             if k == 0 and not args.no_warmup:
-                cold = projective_reconstruction(
-                    data["F_hat"], data["weights"], data["obs_view"], data["obs_track"],
-                    data["obs_xy"], data["n_views"], options=options)
+                cold = _run(data, options)
                 print(f"# warm-up, untimed: {f.stem} cold {cold.times['total']:.2f} s (numba "
                       "loads its kernels once per process)", flush=True)
             if k == 0:
                 print(head, flush=True)
             name = f.stem.replace("_", " ")
-            runs = [projective_reconstruction(
-                data["F_hat"], data["weights"], data["obs_view"], data["obs_track"],
-                data["obs_xy"], data["n_views"], options=options)
-                for _ in range(max(1, args.repeat))]
+            runs = [_run(data, options) for _ in range(max(1, args.repeat))]
             res = min(runs, key=lambda r: r.times["total"])
             if len(runs) > 1:
                 print(f"# {name}: {len(runs)} runs, median "

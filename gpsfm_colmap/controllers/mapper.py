@@ -870,23 +870,23 @@ def cluster_stage(clusters: list, data: DatabaseData, tracks: Tracks, graph: Vie
     models: list[ModelResult | None] = [None] * K
     errors: dict[int, str] = {}
     rerun: list[int] = []
+
+    def here(o: MapperOptions) -> MapperOptions:
+        # A cluster run in this process (the first; one whose worker died) gets a worker's
+        # threads, not all of them: with several threads Ceres and numba sum in an order of
+        # their own, so the first cluster's model and its principal-point decision (for every
+        # cluster) changed from run to run (measured 2026-12-21 on the 198-image survey:
+        # 31,382 / 31,380 / 31,376 points in three runs, its first upgrade candidate
+        # explaining 18,248 or 18,240 observations; a marginal cluster's verification can tip
+        # on less).  Single-threaded, every cluster's model is the same whoever runs it.
+        return o if pool is None else _with_threads(
+            dataclasses.replace(o, num_threads=pool.job.threads))
+
     try:
         with timer("clusters"):
-            # The first cluster runs with a worker's threads, not all of them: with several
-            # threads Ceres and numba sum in an order of their own, so its model and its
-            # principal-point decision (for every cluster) changed from run to run (measured
-            # 2026-12-21 on the 198-image survey: 31,382 / 31,380 / 31,376 points in three
-            # runs, its first upgrade candidate explaining 18,248 or 18,240 observations; a
-            # marginal cluster's verification can tip on less).  Single-threaded, every
-            # cluster's model is the same whoever runs it.
-            first_options = cluster_options if pool is None else _with_threads(
-                dataclasses.replace(cluster_options, num_threads=pool.job.threads))
-            try:
-                models[0] = reconstruct_cluster(0, clusters[0].image_ids, K, data, tracks,
-                                                graph, F, first_options, timer,
-                                                database_copy, down_weighted)
-            finally:
-                set_num_threads(options.num_threads)  # numba's pool is the process's
+            models[0] = reconstruct_cluster(0, clusters[0].image_ids, K, data, tracks, graph,
+                                            F, here(cluster_options), timer, database_copy,
+                                            down_weighted)
             pp_test = models[0].principal_points if models[0] is not None else None
             if pp_test is not None:
                 # The first cluster's principal-point test decides for the others and the
@@ -914,22 +914,17 @@ def cluster_stage(clusters: list, data: DatabaseData, tracks: Tracks, graph: Vie
                 lost = rerun = sorted(k for k, o in outcomes.items() if o.retry)
             else:
                 lost = list(range(1, K))
-            if pool is not None:  # (the model a worker would have made)
-                cluster_options = _with_threads(dataclasses.replace(
-                    cluster_options, num_threads=pool.job.threads))
-            try:
-                for k in progress(lost, "clusters", unit="cluster"):
-                    models[k] = reconstruct_cluster(k, clusters[k].image_ids, K, data, tracks,
-                                                    graph, F, cluster_options, timer,
-                                                    database_copy, down_weighted)
-            finally:
-                set_num_threads(options.num_threads)
+            for k in progress(lost, "clusters", unit="cluster"):
+                models[k] = reconstruct_cluster(k, clusters[k].image_ids, K, data, tracks,
+                                                graph, F, here(cluster_options), timer,
+                                                database_copy, down_weighted)
     except BaseException:
         if pool is not None:  # the run is abandoned (an error, Ctrl-C): end them at once
             pool.close(kill=True)
             pool = None
         raise
     finally:
+        set_num_threads(options.num_threads)  # numba's pool is the process's (here())
         if pool is not None:
             pool.close()
     if pp_test is None:  # the first cluster with a test (each tested itself)
