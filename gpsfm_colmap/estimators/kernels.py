@@ -31,6 +31,20 @@ iteration).  It is serial and releases the GIL; efns.py runs blocks of pairs on 
 The first compile takes ~40-70 s (numba re-optimises every linked helper in each caller);
 the helpers are module globals so that numba's on-disk cache can key them (a closure cell
 holding a dispatcher pickles with a per-process id, which made every process recompile).
+
+Rounding, the same in every process: the kernels are compiled without ``fastmath`` (strict
+IEEE), but for one leaf of EFNS (``_efns_x_matrix``, which calls nothing).  With ``contract``
+(FMA) on every kernel, a process that compiled them ran other machine code than one that
+loaded them from numba's cache, on the same inputs: 2 of castle-P30's first 60 F's differed
+by 5e-13, the projective BA's output differed, and so did the first run's model after
+installing from the later runs' (a helper — or a parallel loop's body, compiled as its own
+function — runs as compiled alone in the first process, as optimised again inside its caller
+from the cache, and FMA contraction depends on which).  The cost, measured on this
+project's 2-core machine: EFNS at 154 matches a pair 0.456 → 0.58 ms with strict IEEE
+everywhere, back to ~0.46 with reassociation in that one leaf; the projective BA's seconds
+unchanged (House 0.095 / 0.082 s, Park Gate 1.31 / 1.32 s).
+``tests/test_kernels.py::test_compiled_and_cached_kernels_agree`` compiles them in a fresh
+cache and compares.
 """
 
 from __future__ import annotations
@@ -139,7 +153,7 @@ def get_num_threads() -> int:
 def _compile_camera_pair_blocks():
     nb = _numba
 
-    @nb.njit(parallel=True, cache=True, nogil=True, fastmath={"contract"})
+    @nb.njit(parallel=True, cache=True, nogil=True)
     def kernel(Qt, QhT, XXt, pair_a, pair_b, pair_j, pair_key, cam_start, cam_key_start,
                cam_order, out):  # pragma: no cover
         # Each camera i sums the pairs whose first observation is in it (their camera pairs
@@ -243,7 +257,7 @@ def camera_pair_blocks(Qt: np.ndarray, QhT: np.ndarray, XXt: np.ndarray, pair_a:
 def _compile_linearize_blocks():
     nb = _numba
 
-    @nb.njit(parallel=True, cache=True, nogil=True, fastmath={"contract"})
+    @nb.njit(parallel=True, cache=True, nogil=True)
     def kernel(P, X, C, view, track, e, r, w, omega, track_start, n_chunks, V, g_p, Qh,
                T_buf, gc_buf):  # pragma: no cover
         m = track_start.shape[0]
@@ -357,7 +371,7 @@ def linearize_blocks(P: np.ndarray, X: np.ndarray, C: np.ndarray, view: np.ndarr
 def _compile_schur_terms():
     nb = _numba
 
-    @nb.njit(parallel=True, cache=True, nogil=True, fastmath={"contract"})
+    @nb.njit(parallel=True, cache=True, nogil=True)
     def reduce_kernel(Qh, Vinv, g_p, X, view, track_start, n_chunks, Qt, h_buf
                       ):  # pragma: no cover
         m = track_start.shape[0]
@@ -378,7 +392,7 @@ def _compile_schur_terms():
                         for u in range(4):
                             h[i, 4 * a + u] += za * X[j, u]
 
-    @nb.njit(parallel=True, cache=True, nogil=True, fastmath={"contract"})
+    @nb.njit(parallel=True, cache=True, nogil=True)
     def back_kernel(Qh, Vinv, g_p, X, dP, view, track_start, dp):  # pragma: no cover
         m = track_start.shape[0]
         k = view.shape[0]
@@ -462,9 +476,11 @@ def _compile_efns():
     global _efns_to_pixels, _efns_times_w, _efns_drop, _efns_weighted_cost, _efns_threshold2
     global _efns_rank2_unit, _efns_jacobi_eigh, _efns_select, _efns_median, _efns_pair
     flags = {"cache": True, "nogil": True, "error_model": "numpy"}
-    # "contract" (FMA) only: NaN / inf tests must stay exact (no nnan / ninf)
-    jit = nb.njit(fastmath={"contract"}, **flags)
-    # reassociation lets LLVM vectorise the sums over the points (rounding-level change only)
+    # strict IEEE (no fastmath) but in one leaf: see "Rounding" in the module docstring
+    jit = nb.njit(**flags)
+    # reassociation lets LLVM vectorise the sums over the points (rounding-level change only);
+    # _efns_x_matrix calls nothing, and with these flags on it alone the compiled and the
+    # cached code agree bit for bit (tested)
     jit_sum = nb.njit(fastmath={"contract", "reassoc"}, **flags)
 
     @jit
