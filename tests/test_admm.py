@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
+from gpsfm_colmap.estimators import kernels
 from gpsfm_colmap.estimators.admm import ADMMOptions, admm_rank6, project_rank6, triplet_consistency
 from gpsfm_colmap.scene.nview import NViewMatrix, sigma_ratio
 
@@ -99,3 +101,25 @@ def test_triplet_consistency_returns_rank6_matrices():
     assert (s[:, 6] / s[:, 5]).max() < 1e-8
     # Close to the measured matrices (the data term), rank 6 by construction.
     assert np.all(np.linalg.norm((B - T_hat).reshape(len(tr), -1), axis=1) < 0.5)
+
+
+@pytest.mark.skipif(not kernels.available(), reason="numba not available")
+def test_compiled_admm_is_the_numpy_route(monkeypatch):
+    """The compiled projections (warm Jacobi sweeps instead of LAPACK) give the numpy route's
+    ADMM: the same iterations and the same F to rounding, on both the n-view and the
+    single-triplet ADMM."""
+    nv, triplets = scene(12, 3, noise=1e-2)
+    edges = nv.triplet_edges(triplets)
+    T_hat = nv.triplet_matrices(triplets)
+    compiled = admm_rank6(nv.blocks, edges, ADMMOptions(max_iterations=400))
+    c_compiled, B_compiled = triplet_consistency(T_hat, 60, return_matrices=True)
+    monkeypatch.setenv("GPSFM_NO_NUMBA", "1")
+    assert not kernels.available()
+    plain = admm_rank6(nv.blocks, edges, ADMMOptions(max_iterations=400))
+    c_plain, B_plain = triplet_consistency(T_hat, 60, return_matrices=True)
+    assert compiled.iterations == plain.iterations
+    assert np.abs(compiled.F - plain.F).max() < 1e-12
+    assert np.allclose(compiled.history["primal"], plain.history["primal"], rtol=1e-6,
+                       atol=1e-14)
+    assert np.allclose(c_compiled, c_plain, rtol=1e-9)
+    assert np.abs(B_compiled - B_plain).max() < 1e-12

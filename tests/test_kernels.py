@@ -12,7 +12,8 @@ import pytest
 
 from gpsfm_colmap.estimators import kernels
 
-# Fits EFNS on noisy pairs with wrong matches and runs a projective BA, one thread, and prints
+# Fits EFNS on noisy pairs with wrong matches, runs a projective BA and both ADMMs, one
+# thread, and prints
 # an md5 of every output.  (Run in a fresh interpreter: numba compiles or loads a kernel once
 # per process.)
 _SCRIPT = r"""
@@ -22,8 +23,10 @@ import gpsfm_colmap
 from scipy.spatial.transform import Rotation
 from gpsfm_colmap.estimators import kernels
 from gpsfm_colmap.estimators.efns import EFNSOptions, efns_fundamental_batch
+from gpsfm_colmap.estimators.admm import ADMMOptions, admm_rank6, triplet_consistency
 from gpsfm_colmap.estimators.projective_ba import ProjectiveBAOptions, projective_bundle_adjustment
 sys.path.insert(0, sys.argv[1])
+from test_admm import scene
 from test_projective_ba import _perturb, _scene
 
 assert kernels.available()
@@ -49,14 +52,18 @@ P, X, view, track, xy, _, _ = _scene(n=12, m=400, sigma=2e-3, seed=1, outliers=0
 P0, X0 = _perturb(P, X, 0.02)
 P1, X1, binfo = projective_bundle_adjustment(P0, X0, view, track, xy, ProjectiveBAOptions())
 print("ba", h(P1), h(X1), binfo.iterations)
+nv, triplets = scene(12, 3, noise=1e-2)
+r = admm_rank6(nv.blocks, nv.triplet_edges(triplets), ADMMOptions(max_iterations=400))
+c, B = triplet_consistency(nv.triplet_matrices(triplets), 60, return_matrices=True)
+print("admm", h(r.F), r.iterations, h(c), h(B))
 """
 
 
 @pytest.mark.skipif(not kernels.available(), reason="numba is not available (numpy routes)")
 def test_compiled_and_cached_kernels_agree(tmp_path):
-    """Two processes on one fresh numba cache: the first compiles every EFNS and BA kernel,
-    the second loads them.  With ``fastmath`` ``contract`` on the kernels this failed (the
-    compiled and the cached machine code differed; kernels.py's docstring, "Rounding")."""
+    """Two processes on one fresh numba cache: the first compiles every EFNS, BA and ADMM
+    kernel, the second loads them.  With ``fastmath`` ``contract`` on the kernels this failed
+    (the compiled and the cached machine code differed; kernels.py's docstring, "Rounding")."""
     env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "cache"))
     env.pop("GPSFM_NO_NUMBA", None)
     tests = str(Path(__file__).parent)
@@ -70,5 +77,5 @@ def test_compiled_and_cached_kernels_agree(tmp_path):
     compiled = run()
     assert list((tmp_path / "cache").rglob("*.nbi")), "numba wrote no cache"
     loaded = run()
-    assert "efns" in compiled and "ba" in compiled
+    assert all(k in compiled for k in ("efns", "ba", "admm"))
     assert compiled == loaded

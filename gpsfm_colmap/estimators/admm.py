@@ -32,6 +32,7 @@ import scipy.sparse as sp
 
 from ..log import logger, progress
 from ..scene.nview import TRIPLET_SLOTS, sigma_ratio
+from . import kernels
 
 
 @dataclass
@@ -68,6 +69,13 @@ class ADMMResult:
     history: dict[str, list[float]] = field(default_factory=dict)
     iterations: int = 0
     converged: bool = False
+
+
+#: The compiled route's eigenvectors start afresh every this many iterations (the warm starts'
+#: rotations keep them orthonormal to rounding; this bounds its drift).
+_COLD_EVERY = 50
+#: A triplet of :func:`triplet_consistency` may leave the batch from this iteration on.
+_TRIPLET_MIN_ITERATIONS = 10
 
 
 def project_rank6(A: np.ndarray) -> np.ndarray:
@@ -139,6 +147,9 @@ def admm_rank6(F_hat: np.ndarray, edges: np.ndarray, options: ADMMOptions | None
     wN = N[:, None]
     norm_w = wN[used]
     T = B
+    # The compiled projection's eigenvectors, kept between iterations (warm starts).
+    V = np.empty((m, 9, 9)) if m and kernels.available() else None
+    B = np.array(B)  # (written in place by the compiled route)
     for it in progress(range(1, opt.max_iterations + 1), "ADMM", unit="iteration"):
         # (7) F-update: the mean of B + Γ over the triplets of each pair plus the data term
         # (B and Γ are symmetric, so the upper slot blocks carry everything).
@@ -151,10 +162,16 @@ def admm_rank6(F_hat: np.ndarray, edges: np.ndarray, options: ADMMOptions | None
         F = F_new
         T = gather(F)
         # (9) rank-6 projection, (10) multiplier update.
-        B = project_rank6(T - Gamma)
-        R = B - T
-        Gamma += R
-        primal = float(np.sqrt((R ** 2).sum() / max((T ** 2).sum(), 1e-300)))
+        sums = None if V is None else kernels.rank6_step(
+            T, Gamma, V, it % _COLD_EVERY != 1, B)
+        if sums is not None:
+            r2, t2 = sums.sum(axis=0)
+        else:
+            B = project_rank6(T - Gamma)
+            R = B - T
+            Gamma += R
+            r2, t2 = (R ** 2).sum(), (T ** 2).sum()
+        primal = float(np.sqrt(r2 / max(t2, 1e-300)))
         hist["iteration"].append(float(it))
         hist["primal"].append(primal)
         hist["dual"].append(dual)
@@ -184,10 +201,16 @@ def triplet_consistency(F_hat_T: np.ndarray, iterations: int = 1000, alpha: floa
     independent, so they run batched; a triplet leaves the batch once its relative primal and
     dual residuals are below ``tol`` (``c_k`` needs only a few significant digits).
     ``return_matrices``: also return the rank-6 projections B_k (m, 9, 9) of the final F̃_τ(k)
-    (consistent 3-view matrices: cameras by Corollary 1).
+    (consistent 3-view matrices: cameras by Corollary 1).  With numba each triplet runs in
+    one compiled pass (``kernels.triplet_admm``, the same iterations); this batched numpy loop
+    is the fallback.
     """
     T_hat = np.asarray(F_hat_T, dtype=np.float64)
     m = len(T_hat)
+    compiled = kernels.triplet_admm(T_hat, iterations, alpha, tol, _TRIPLET_MIN_ITERATIONS,
+                                    _COLD_EVERY) if m else None
+    if compiled is not None:
+        return compiled if return_matrices else compiled[0]
     T = T_hat.copy()
     B = T_hat.copy()
     Gamma = np.zeros_like(T)
@@ -202,11 +225,11 @@ def triplet_consistency(F_hat_T: np.ndarray, iterations: int = 1000, alpha: floa
         Ba = project_rank6(Tn - Ga)
         R = Ba - Tn
         Ga = Ga + R
-        nrm = (Tn ** 2).sum(axis=(1, 2))
-        primal = np.sqrt((R ** 2).sum(axis=(1, 2)) / nrm)
+        r2, nrm = (R ** 2).sum(axis=(1, 2)), (Tn ** 2).sum(axis=(1, 2))
+        primal = np.sqrt(r2 / nrm)
         dual = np.sqrt(((Tn - Ta) ** 2).sum(axis=(1, 2)) / nrm)
         T[active], B[active], Gamma[active] = Tn, Ba, Ga
-        if it >= 10:
+        if it >= _TRIPLET_MIN_ITERATIONS:
             active = active[(primal >= tol) | (dual >= tol)]
     c = np.linalg.norm((T - T_hat).reshape(m, -1), axis=1)
     return (c, B) if return_matrices else c

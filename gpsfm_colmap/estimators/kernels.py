@@ -462,6 +462,159 @@ def schur_back_substitute(Qh: np.ndarray, Vinv: np.ndarray, g_p: np.ndarray, X: 
 
 
 # ---------------------------------------------------------------------------------------------
+# ADMM (admm.py): the rank-6 projection of every triplet matrix, eqs. (9)-(10).
+
+
+def _compile_admm():
+    _efns_kernels()   # binds the module global _efns_jacobi_eigh used below
+    nb = _numba
+    # the helper is a module global, not a closure cell (numba's on-disk cache; _compile_efns)
+    global _admm_project, _admm_scratch
+    jit = nb.njit(cache=True, nogil=True)   # strict IEEE ("Rounding", module docstring)
+
+    @jit
+    def _admm_scratch():  # pragma: no cover - compiled
+        """_admm_project's work arrays: A, S (9, 9), lam (9,), used (9,), small (3,)."""
+        return (np.empty((9, 9)), np.empty((9, 9)), np.empty(9), np.empty(9, np.bool_),
+                np.empty(3, np.int64))
+
+    @jit
+    def _admm_project(A0, A, lam, V, warm, S, used, small, B):  # pragma: no cover - compiled
+        """B = the nearest rank-6 matrix of the symmetric 9×9 A0 (project_rank6 of the numpy
+        route: its three eigenvalues of smallest |λ| removed); V its eigenvectors (warm: V
+        holds a nearby matrix's), A, lam, S, used, small scratch."""
+        for i in range(9):
+            for j in range(9):
+                A[i, j] = A0[i, j]
+        _efns_jacobi_eigh(A, lam, V, warm, S)
+        for i in range(9):
+            used[i] = False
+        for s in range(3):
+            best = -1
+            for i in range(9):
+                if not used[i] and (best < 0 or abs(lam[i]) < abs(lam[best])):
+                    best = i
+            used[best] = True
+            small[s] = best
+        for i in range(9):
+            for j in range(9):
+                b = A0[i, j]
+                for s in range(3):
+                    c = small[s]
+                    b -= lam[c] * V[i, c] * V[j, c]
+                B[i, j] = b
+
+    @jit
+    def step(T, Gamma, V, warm, B, sums):  # pragma: no cover - compiled
+        A, S, lam, used, small = _admm_scratch()
+        A0 = np.empty((9, 9))
+        for k in range(T.shape[0]):
+            for i in range(9):
+                for j in range(9):
+                    A0[i, j] = T[k, i, j] - Gamma[k, i, j]
+            _admm_project(A0, A, lam, V[k], warm, S, used, small, B[k])
+            r2 = 0.0
+            t2 = 0.0
+            for i in range(9):
+                for j in range(9):
+                    r = B[k, i, j] - T[k, i, j]
+                    Gamma[k, i, j] += r
+                    r2 += r * r
+                    t2 += T[k, i, j] * T[k, i, j]
+            sums[k, 0] = r2
+            sums[k, 1] = t2
+
+    @jit
+    def triplet(T_hat, iterations, alpha, tol, min_iterations, cold_every, c_out,
+                B_out):  # pragma: no cover - compiled
+        A, S, lam, used, small = _admm_scratch()
+        T = np.empty((9, 9))
+        Tn = np.empty((9, 9))
+        G = np.empty((9, 9))
+        A0 = np.empty((9, 9))
+        V = np.empty((9, 9))
+        for k in range(T_hat.shape[0]):
+            B = B_out[k]
+            for i in range(9):
+                for j in range(9):
+                    T[i, j] = T_hat[k, i, j]
+                    B[i, j] = T_hat[k, i, j]
+                    G[i, j] = 0.0
+            for it in range(1, iterations + 1):
+                nrm = 0.0
+                dual = 0.0
+                for i in range(9):
+                    for j in range(9):
+                        if i // 3 == j // 3:   # the zero diagonal blocks
+                            Tn[i, j] = 0.0
+                        else:
+                            z = 0.5 * ((B[i, j] + G[i, j]) + (B[j, i] + G[j, i]))
+                            Tn[i, j] = (z + alpha * T_hat[k, i, j]) / (1.0 + alpha)
+                        nrm += Tn[i, j] * Tn[i, j]
+                        d = Tn[i, j] - T[i, j]
+                        dual += d * d
+                for i in range(9):
+                    for j in range(9):
+                        A0[i, j] = Tn[i, j] - G[i, j]
+                _admm_project(A0, A, lam, V, (it - 1) % cold_every != 0, S, used, small, B)
+                r2 = 0.0
+                for i in range(9):
+                    for j in range(9):
+                        r = B[i, j] - Tn[i, j]
+                        G[i, j] += r
+                        r2 += r * r
+                        T[i, j] = Tn[i, j]
+                if (it >= min_iterations and np.sqrt(r2 / nrm) < tol
+                        and np.sqrt(dual / nrm) < tol):
+                    break
+            c2 = 0.0
+            for i in range(9):
+                for j in range(9):
+                    d = T[i, j] - T_hat[k, i, j]
+                    c2 += d * d
+            c_out[k] = np.sqrt(c2)
+
+    return step, triplet
+
+
+def _admm_kernels():
+    return _kernel("admm", _compile_admm, "the ADMM projections")
+
+
+def triplet_admm(T_hat: np.ndarray, iterations: int, alpha: float, tol: float,
+                 min_iterations: int, cold_every: int):
+    """admm.triplet_consistency compiled: each triplet's own ADMM in one pass (no batch to
+    gather from and scatter to each iteration), its rank-6 projections by warm Jacobi sweeps.
+    Returns (c (m,), B (m, 9, 9)); None without numba."""
+    if not available():
+        return None
+    _, fn = _admm_kernels()
+    T_hat = np.ascontiguousarray(T_hat, dtype=np.float64)
+    c = np.empty(len(T_hat))
+    B = np.empty_like(T_hat)
+    fn(T_hat, int(iterations), float(alpha), float(tol), int(min_iterations),
+       int(cold_every), c, B)
+    return c, B
+
+
+def rank6_step(T: np.ndarray, Gamma: np.ndarray, V: np.ndarray, warm: bool, B: np.ndarray
+               ) -> np.ndarray | None:
+    """One ADMM projection and multiplier update over the triplets, compiled: B_k = the
+    nearest rank-6 matrix of T_k − Γ_k (its three eigenvalues of smallest |λ| removed), then
+    Γ_k += B_k − T_k; all (m, 9, 9), B and Γ written in place.  The eigenvectors V (m, 9, 9)
+    are kept from one call to the next (``warm``: V holds the last iteration's): warm Jacobi
+    sweeps instead of a LAPACK call per 9×9 matrix, the numpy route's largest cost on small
+    problems (House: 969 iterations).  Returns sums (m, 2): ‖B_k − T_k‖², ‖T_k‖²; None
+    without numba."""
+    if not available():
+        return None
+    fn, _ = _admm_kernels()
+    sums = np.empty((len(T), 2))
+    fn(T, Gamma, V, bool(warm), B, sums)
+    return sums
+
+
+# ---------------------------------------------------------------------------------------------
 # EFNS (maximum-likelihood fundamental matrices, efns.py): each pair fitted alone.
 # Every helper mirrors a function of the numpy route in efns.py (named in its docstring) and
 # keeps its operation order where that is cheap, so that both routes agree to rounding.
