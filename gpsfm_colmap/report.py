@@ -744,9 +744,24 @@ def _image_outcome(i: int, stage: VerificationStage) -> str:
     return "; ".join(out) or "kept (supported by its pairs in the final check)"
 
 
+def cluster_worker_notes(m: ModelResult) -> dict[int, str]:
+    """Cluster index -> what happened to its worker process, for the clusters of a
+    partitioned model whose worker gave no answer (it died: the cluster was run again in the
+    main process; it hung: the cluster was given up)."""
+    stage = getattr(m, "cluster_stage", None)
+    if stage is None:
+        return {}
+    notes = {}
+    for k, why in sorted(stage.worker_errors.items()):
+        notes[k] = why + (", run again in the main process" if k in stage.rerun_here else
+                          ", given up")
+    return notes
+
+
 def _clusters_html(m: ModelResult, names: dict[int, str]) -> str:
     """The paragraph and table of a partitioned model's clusters and their merge."""
     accepted = {a.cluster: a for a in m.merge.alignments} if m.merge is not None else {}
+    workers = cluster_worker_notes(m)
     rows = []
     for k, c in enumerate(m.clusters):
         a = accepted.get(k)
@@ -761,6 +776,8 @@ def _clusters_html(m: ModelResult, names: dict[int, str]) -> str:
                      f"centres {100 * a.centre_fraction:.2f} % of the extent)"
                      if a is not None and a.accepted else
                      f"not merged: {a.why}" if a is not None else "not merged")
+        if k in workers:
+            state += f"; {workers[k]}"
         rows.append([str(k + 1), str(len(c.image_ids)) if c is not None else "–",
                      str(c.reconstruction.num_reg_images()) if c is not None else "–",
                      _e(focal), _e(state)])
@@ -1046,6 +1063,9 @@ def log_summary(result: MapperResult, write_unverified: bool = False) -> None:
             merged = len(m.merge.merged_clusters) if m.merge is not None else 0
             status += (f"; reconstructed as {len(m.clusters)} overlapping clusters, {merged} "
                        "merged")
+            workers = cluster_worker_notes(m)
+            if workers:
+                status += "".join(f"; cluster {k + 1}: {why}" for k, why in workers.items())
         up = m.upgrade
         if up is not None and up.candidates and not m.self_calibration_consistent:
             c = up.candidates[up.chosen]

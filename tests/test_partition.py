@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import importlib.util
+
 import numpy as np
 import pycolmap
 import pytest
@@ -232,6 +234,39 @@ def test_partitioned_model_report(partitioned_run, tmp_path):
     html = (tmp_path / "report" / "report.html").read_text()
     assert "overlapping clusters" in html
     assert "reference frame" in html
+
+
+def test_summary_and_report_tell_a_failed_worker(partitioned_run, tmp_path, caplog):
+    """A cluster whose worker died (run again here) and one whose worker hung (given up) are
+    named in the summary and in the report's cluster table; a run without either says
+    nothing of workers."""
+    import dataclasses
+    import logging
+
+    from gpsfm_colmap.report import log_summary
+
+    result, _ = partitioned_run
+    (m,) = result.models
+    with caplog.at_level(logging.INFO, logger="gpsfm_colmap"):
+        log_summary(result)
+    assert "Summary" in caplog.text and "main process" not in caplog.text
+    caplog.clear()
+    stage = dataclasses.replace(m.cluster_stage, worker_errors={
+        1: "its worker process ended (exit -9)",
+        2: "no answer within 600 s (its worker was killed)"}, rerun_here=[1])
+    failed = dataclasses.replace(result, models=[dataclasses.replace(m, cluster_stage=stage)])
+    with caplog.at_level(logging.INFO, logger="gpsfm_colmap"):
+        log_summary(failed)
+    assert ("cluster 2: its worker process ended (exit -9), run again in the main process"
+            in caplog.text)
+    assert "cluster 3: no answer within 600 s (its worker was killed), given up" in caplog.text
+    if importlib.util.find_spec("matplotlib") is not None:
+        from gpsfm_colmap.report import write_report
+
+        write_report(failed, tmp_path / "report")
+        html = (tmp_path / "report" / "report.html").read_text()
+        assert "(exit -9), run again in the main process" in html
+        assert "was killed), given up" in html
 
 
 def test_clusters_in_this_process_give_the_same_model(partitioned_run):
