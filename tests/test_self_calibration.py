@@ -330,3 +330,46 @@ def test_observations_choose_reference_and_keep_order():
     np.testing.assert_allclose(res.K[:, 0, 0], focals, rtol=1e-6)
     assert np.max(rotation_errors_deg(res.R, R)) < 0.1
     assert res.info["cheirality_fraction"] == 1.0
+
+
+@pytest.mark.parametrize("per_image", [False, True], ids=["shared_camera", "per_image_cameras"])
+def test_batched_jacobian_is_scipys_forward_difference(per_image, monkeypatch):
+    """The refinement's Jacobian (every perturbed θ in one batched residual call) is the one
+    ``least_squares(jac="2-point")`` computes, bit for bit, and so is every refinement's
+    result; the batched residuals equal the single ones."""
+    from scipy.optimize import least_squares
+    from scipy.optimize._numdiff import approx_derivative
+
+    from gpsfm_colmap.estimators import self_calibration as sc
+
+    rng = np.random.default_rng(3)
+    n = 12
+    focals = rng.uniform(800, 2400, n) if per_image else None
+    K, R, t, Xw, cam, sizes = synthetic_scene(n_images=n, per_image=per_image, focals=focals,
+                                              n_points=200, seed=2)
+    Xh = homogeneous(Xw)
+    X = Xh @ np.linalg.inv(random_homography(rng)).T
+    P = []
+    for Pi in cameras(K, R, t):
+        x = Xh @ Pi.T
+        P.append(dlt_resection(X, x[:, :2] / x[:, 2:] + rng.normal(scale=0.5, size=(len(x), 2))))
+    calls = []
+
+    def recording(fun, x0, **kw):
+        calls.append(fun.__self__)
+        out = least_squares(fun, x0, **kw)
+        assert kw["jac"] == fun.__self__.jacobian
+        plain = least_squares(fun, x0, **dict(kw, jac="2-point"))
+        assert np.array_equal(out.x, plain.x) and out.nfev == plain.nfev
+        for theta in (x0, out.x):
+            f0 = fun(theta)
+            assert np.array_equal(fun.__self__.jacobian(theta),
+                                  approx_derivative(fun, theta, method="2-point", f0=f0))
+            assert np.array_equal(fun(np.stack([theta, 2 * theta]))[0], f0)
+        return out
+
+    monkeypatch.setattr(sc, "least_squares", recording)
+    self_calibrate(np.array(P), X, None, sizes, cam, None)
+    # (a single-image camera's focal is its image's, not a parameter: 8 either way)
+    assert calls and calls[0].n_params == 8
+    assert (calls[0].single_image >= 0).sum() == (n - 1 if per_image else 0)

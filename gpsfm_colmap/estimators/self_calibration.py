@@ -322,10 +322,18 @@ class _Problem:
         return 7 + self.n_free
 
     def K_ref(self, theta):
-        alpha, s, u, v = theta[3:7]
-        g = np.exp(theta[7 + self.param_of[self.c0]])
-        return np.array([[g * np.exp(alpha), g * s, g * u], [0.0, g * np.exp(-alpha), g * v],
-                         [0.0, 0.0, 1.0]])
+        """(..., 3, 3) reference calibration of θ (..., n_params)."""
+        theta = np.asarray(theta, dtype=float)
+        alpha, s, u, v = np.moveaxis(theta[..., 3:7], -1, 0)
+        g = np.exp(theta[..., 7 + self.param_of[self.c0]])
+        K = np.zeros(theta.shape[:-1] + (3, 3))
+        K[..., 0, 0] = g * np.exp(alpha)
+        K[..., 0, 1] = g * s
+        K[..., 0, 2] = g * u
+        K[..., 1, 1] = g * np.exp(-alpha)
+        K[..., 1, 2] = g * v
+        K[..., 2, 2] = 1.0
+        return K
 
     def H(self, theta):
         Kr = self.K_ref(theta)
@@ -337,43 +345,67 @@ class _Problem:
         return H
 
     def K_all(self, theta):
-        Kr = self.K_ref(theta)
-        M = (self.A - self.a[:, :, None] * theta[None, None, :3]) @ Kr
+        """(..., n, 3, 3) calibration of every image for θ (..., n_params)."""
+        theta = np.asarray(theta, dtype=float)
+        Kr = self.K_ref(theta)[..., None, :, :]
+        M = (self.A - self.a[:, :, None] * theta[..., None, None, :3]) @ Kr
         K, _ = rq3(M)
-        return K / K[:, 2:3, 2:3]
+        return K / K[..., 2:3, 2:3]
 
     def group_log_focal(self, theta, logf=None):
-        """``(n_cam,)`` log focal per group (normalised units), NaN for groups without images."""
+        """``(..., n_cam)`` log focal per group (normalised units) for θ (..., n_params), NaN
+        for groups without images."""
+        theta = np.asarray(theta, dtype=float)
         if logf is None:
             K = self.K_all(theta)
-            logf = np.log(np.abs(0.5 * (K[:, 0, 0] + K[:, 1, 1])))
-        out = np.full(self.n_cam, np.nan)
+            logf = np.log(np.abs(0.5 * (K[..., 0, 0] + K[..., 1, 1])))
+        out = np.full(theta.shape[:-1] + (self.n_cam,), np.nan)
         free = self.param_of >= 0
-        out[free] = theta[7 + self.param_of[free]]
+        out[..., free] = theta[..., 7 + self.param_of[free]]
         single = self.single_image >= 0
-        out[single] = logf[self.single_image[single]]
+        out[..., single] = logf[..., self.single_image[single]]
         return out
 
     def residuals(self, theta):
+        """(..., r) residuals of θ (..., n_params): one θ, or a batch of them in one pass
+        (:meth:`jacobian`)."""
         o = self.opt
+        theta = np.asarray(theta, dtype=float)
         K = self.K_all(theta)
-        fx, fy = K[:, 0, 0], K[:, 1, 1]
+        fx, fy = K[..., 0, 0], K[..., 1, 1]
         f = 0.5 * (fx + fy)
         with np.errstate(divide="ignore", invalid="ignore"):
             logf = np.log(np.abs(f))
         logg = self.group_log_focal(theta, logf)
         pg = self.prior_groups
         r = [
-            o.skew_weight * K[:, 0, 1] / f,
+            o.skew_weight * K[..., 0, 1] / f,
             o.aspect_weight * (fx - fy) / f,
-            o.principal_point_weight * K[:, 0, 2] / f,
-            o.principal_point_weight * K[:, 1, 2] / f,
+            o.principal_point_weight * K[..., 0, 2] / f,
+            o.principal_point_weight * K[..., 1, 2] / f,
             # ties the images of a group to its focal
-            o.shared_focal_weight * (logf[self.tied] - logg[self.cam[self.tied]]),
-            o.prior_weight * (logg[pg] - self.log_prior[pg]),
+            o.shared_focal_weight * (logf[..., self.tied] - logg[..., self.cam[self.tied]]),
+            o.prior_weight * (logg[..., pg] - self.log_prior[pg]),
         ]
-        out = np.concatenate(r)
+        out = np.concatenate(r, axis=-1)
         return np.where(np.isfinite(out), out, 1e3)
+
+    def jacobian(self, theta):
+        """(r, n_params) forward-difference Jacobian at θ, as ``least_squares(jac="2-point")``
+        computes it (scipy's step √eps·sign(θ)·max(1, |θ|), divided by the step as
+        represented), but with every perturbed θ in one batched :meth:`residuals` call: scipy
+        calls the residuals once per parameter, and that Python overhead was 8.9 s of a
+        broken 32-image cluster's 42.7 s (47,798 calls).  Equal to scipy's bit for bit
+        (tests/test_self_calibration.py)."""
+        theta = np.asarray(theta, dtype=float)
+        h = np.sqrt(np.finfo(float).eps) * np.where(theta >= 0, 1.0, -1.0) * np.maximum(
+            1.0, np.abs(theta))
+        rows = np.repeat(theta[None], theta.size + 1, axis=0)
+        idx = np.arange(theta.size)
+        rows[idx + 1, idx] = theta + h
+        f = self.residuals(rows)                    # row 0: θ itself
+        dx = (theta + h) - theta
+        return ((f[1:] - f[0]) / dx[:, None]).T
 
     def initial_theta(self, p, g_ref):
         """Start vector from a plane ``p`` and the reference focal: group focals from the data."""
@@ -566,7 +598,7 @@ def _refine_candidates(prob: _Problem, starts, start_costs, chosen, Pc, Xc, obs,
     for i in chosen:
         name, th0 = starts[i]
         try:
-            sol = least_squares(prob.residuals, th0, jac="2-point", method="trf",
+            sol = least_squares(prob.residuals, th0, jac=prob.jacobian, method="trf",
                                 loss=opt.loss,
                                 max_nfev=opt.max_nfev, ftol=opt.ftol, xtol=opt.xtol,
                                 gtol=opt.gtol, x_scale="jac")
