@@ -41,8 +41,9 @@ installing from the later runs' (a helper — or a parallel loop's body, compile
 function — runs as compiled alone in the first process, as optimised again inside its caller
 from the cache, and FMA contraction depends on which).  The cost, measured on this
 project's 2-core machine: EFNS at 154 matches a pair 0.456 → 0.58 ms with strict IEEE
-everywhere, back to ~0.46 with reassociation in that one leaf; the projective BA's seconds
-unchanged (House 0.095 / 0.082 s, Park Gate 1.31 / 1.32 s).
+everywhere; with reassociation kept in that one leaf 0.513-0.518 ms against 0.495-0.499 with
+the old flags in the same run; the projective BA's seconds unchanged (House 0.095 / 0.082 s,
+Park Gate 1.31 / 1.32 s).
 ``tests/test_kernels.py::test_compiled_and_cached_kernels_agree`` compiles them in a fresh
 cache and compares.
 """
