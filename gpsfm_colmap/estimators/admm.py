@@ -163,7 +163,7 @@ def admm_rank6(F_hat: np.ndarray, edges: np.ndarray, options: ADMMOptions | None
         T = gather(F)
         # (9) rank-6 projection, (10) multiplier update.
         sums = None if V is None else kernels.rank6_step(
-            T, Gamma, V, it % _COLD_EVERY != 1, B)
+            T, Gamma, V, (it - 1) % _COLD_EVERY != 0, B)
         if sums is not None:
             r2, t2 = sums.sum(axis=0)
         else:
