@@ -9,6 +9,7 @@ import pycolmap
 import pytest
 
 from gpsfm_colmap.estimators.cluster_merge import ClusterMergeOptions, merge_clusters
+from gpsfm_colmap.estimators.metric_ba import MetricBAOptions
 from gpsfm_colmap.estimators.registration import deregister_images
 from gpsfm_colmap.processors.partition import (
     PartitionOptions,
@@ -223,6 +224,13 @@ def test_partitioned_component_is_one_verified_model(partitioned_run):
     assert acc["rot_median_deg"] < 0.2
     assert acc["focal_median_rel"] < 0.01
     assert "partition" in result.times and "cluster merge" in result.times
+    # The merged model's BA has the merge's loss scale, the clusters' BAs the metric BA's.
+    merged_bas = [r["ba"] for r in m.metric.rounds]
+    assert merged_bas and all(b["loss_scale"] == ClusterMergeOptions().loss_scale
+                              for b in merged_bas)
+    assert all(r["ba"]["loss_scale"] == MetricBAOptions().loss_scale
+               for c in m.clusters for r in c.metric.rounds)
+    assert ClusterMergeOptions().loss_scale != MetricBAOptions().loss_scale
 
 
 def test_partitioned_model_report(partitioned_run, tmp_path):

@@ -981,11 +981,14 @@ def reconstruct_partitioned(
     choice = UpgradeChoice(merged.K, merged.R, merged.t, camera_params=merged.camera_params)
     # The merged cameras are the clusters' (each refined on its own images, the overlaps
     # aligned to 0.05–0.4°): the metric BA of all of them runs to Ceres' relative tolerance
-    # of 1e-6, not the 1e-3 that suffices after a BA of the core tracks.
+    # of 1e-6, not the 1e-3 that suffices after a BA of the core tracks, with its robust loss
+    # at the merge's scale (ClusterMergeOptions.loss_scale: 2 px converges in half the
+    # iterations of 1 px).
     options = _with_principal_points(options, pp_test)
     options = dataclasses.replace(options, metric_ba=dataclasses.replace(
         options.metric_ba, function_tolerance=min(options.metric_ba.function_tolerance,
-                                                  options.cluster_merge.function_tolerance)))
+                                                  options.cluster_merge.function_tolerance),
+        loss_scale=options.cluster_merge.loss_scale))
     with timer("metric refinement"):
         try:
             metric = metric_refinement_stage(problem, proj, choice, data, options,

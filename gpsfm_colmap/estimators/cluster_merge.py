@@ -45,6 +45,18 @@ class ClusterMergeOptions:
     max_focal_difference: float = 0.02
     #: Ceres' relative function tolerance of the merged model's metric BA.
     function_tolerance: float = 1e-6
+    #: Scale (px) of the merged model's robust loss, in place of ``MetricBAOptions.loss_scale``
+    #: (1 px; the clusters keep it).  With 1 px noise a Cauchy loss at 1 px puts the inliers
+    #: where its curvature is negative: Ceres' corrected LM steps then predict half the
+    #: decrease they give (trust-region ratio 1.7–2.3 on every step) and converge linearly,
+    #: 26–42 iterations on the 198-image surveys.  At 2 px: 13–14, the same filter of the
+    #: seams' outliers (4 px) after it, and the final plain BA converged in 2 iterations
+    #: instead of 3–4.  The three surveys' merged + final BAs, offline from the same captured
+    #: input: 17.1 / 18.6 / 15.3 s → 9.5 / 9.7 / 9.7 s; rotation medians 0.02812 / 0.02956 /
+    #: 0.02626° → 0.02662 / 0.02907 / 0.02591°, position medians 38.1 / 42.0 / 38.9 mm →
+    #: 37.9 / 42.3 / 39.2 mm, the maxima as close.  2 px for every metric BA (the clusters'
+    #: too) lost one of the nine clusters of a 198-image survey: not done.
+    loss_scale: float = 2.0
 
 
 @dataclass

@@ -347,7 +347,7 @@ def bundle_adjust(rec: pycolmap.Reconstruction, options: MetricBAOptions | None 
     The gauge is fixed by two camera poses (``BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD``);
     the intrinsics of ``constant_camera_ids`` are held.  Returns ``{"initial_cost",
     "final_cost", "iterations", "termination", "usable", "seconds", "num_residuals"}``
-    (Ceres costs: ½ Σ ρ(r²)).
+    (Ceres costs: ½ Σ ρ(r²)), ``"loss"`` and ``"loss_scale"``.
     """
     o = options or MetricBAOptions()
     bo = pycolmap.BundleAdjustmentOptions()
@@ -391,6 +391,8 @@ def bundle_adjust(rec: pycolmap.Reconstruction, options: MetricBAOptions | None 
         usable=bool(summary.is_solution_usable()),
         num_residuals=int(summary.num_residuals),
         seconds=dt,
+        loss=o.loss,
+        loss_scale=float(o.loss_scale),
     )
 
 
