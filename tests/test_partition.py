@@ -231,6 +231,10 @@ def test_partitioned_component_is_one_verified_model(partitioned_run):
     assert all(r["ba"]["loss_scale"] == MetricBAOptions().loss_scale
                for c in m.clusters for r in c.metric.rounds)
     assert ClusterMergeOptions().loss_scale != MetricBAOptions().loss_scale
+    # The first cluster tested the principal points; the workers' clusters, started before
+    # that test was done, waited for its decision instead of testing themselves.
+    assert m.clusters[0].principal_points is not None
+    assert all(c.principal_points is None for c in m.clusters[1:])
 
 
 def test_partitioned_model_report(partitioned_run, tmp_path):
@@ -359,6 +363,27 @@ def test_pool_survives_a_dead_worker():
     assert len(dead) <= 1 and all("worker" in out[k].error and out[k].retry for k in dead)
     # the clusters the living worker ran: no model (the job has no data), and no error
     assert all(o.model is None and not o.error for k, o in out.items() if k not in dead)
+
+
+def test_pool_decision_reaches_only_the_tasks_that_await_it():
+    """Tasks handed out before the decision wait for it; a worker whose task ended before it
+    asked (here: the job has no data, so the cluster fails at once) skips the line and takes
+    its next task."""
+    from gpsfm_colmap.controllers.cluster_pool import ClusterJob, ClusterPool, ClusterTask
+    from gpsfm_colmap.controllers.mapper import MapperOptions
+
+    job = ClusterJob(None, None, None, {}, None, frozenset(), 5)
+    with ClusterPool(2, job) as pool:
+        left = pool.start([ClusterTask(k, np.arange(3), MapperOptions(),
+                                       await_principal_points=True) for k in (1, 2, 3)])
+        assert [t.k for t in left] == [3]  # one task a worker
+        with pytest.raises(RuntimeError, match="decide"):
+            pool.run([])
+        pool.decide({"free": False})
+        out = pool.run(left + [ClusterTask(4, np.arange(3), MapperOptions())], timeout_s=60)
+        assert all(p.poll() is None for p in pool.procs)  # no worker choked on the line
+    assert sorted(out) == [1, 2, 3, 4]
+    assert all(o.model is None and not o.error for o in out.values())
 
 
 def test_pool_gives_up_a_cluster_whose_worker_hangs():

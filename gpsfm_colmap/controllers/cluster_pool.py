@@ -15,6 +15,13 @@ the mapper's own ``reconstruct_cluster``, writes ``OUT/k.pkl`` (the ModelResult 
 pycolmap objects, which do not pickle) and ``OUT/k/`` (its reconstruction, COLMAP binary) and
 answers ``k ok`` (or ``k error ...``) on stdout.  A worker that dies costs its cluster only:
 its images are left to the merge's absolute-pose registration, like a cluster that failed.
+
+The tasks handed out while the parent still reconstructs the first cluster (``start``) wait,
+after their projective reconstruction and self-calibration, for its principal-point decision:
+the line ``pp TEST`` (a pickle of the test, or ``-`` for none), which the parent sends
+(``decide``) when the first cluster is done.  A worker whose cluster ended before it asked
+skips the line.  So no core waits for the first cluster, and every cluster's model is the one
+it would have had with the decision in its options from the start.
 """
 
 from __future__ import annotations
@@ -58,6 +65,9 @@ class ClusterTask:
     k: int
     image_ids: np.ndarray
     options: Any  #: MapperOptions
+    #: Wait for the parent's principal-point decision (the ``pp`` line) before the upgrade
+    #: choice: a task handed out before the first cluster, whose test decides, is done.
+    await_principal_points: bool = False
 
 
 @dataclass
@@ -106,6 +116,9 @@ class ClusterPool:
     def __init__(self, n: int, job: ClusterJob) -> None:
         self.n, self.job = n, job
         self.procs: list[subprocess.Popen] = []
+        self._busy: dict[int, int] = {}  # worker -> k of the task it holds
+        self._started: dict[int, float] = {}  # worker -> when its task was handed over
+        self._awaiting: set[int] = set()  # workers whose task waits for the decision
         self._tmp = tempfile.TemporaryDirectory(prefix="gpsfm_clusters_",
                                                 ignore_cleanup_errors=True)
         self.dir = Path(self._tmp.name)
@@ -159,47 +172,86 @@ class ClusterPool:
                 p.stdout.close()
         self._tmp.cleanup()
 
+    def _send(self, w: int, line: str) -> bool:
+        """One protocol line to worker ``w``; False when it is gone."""
+        try:
+            self.procs[w].stdin.write(line + "\n")
+            self.procs[w].stdin.flush()
+            return True
+        except (OSError, ValueError):  # (ValueError: its pipe was closed)
+            return False
+
+    def _give(self, w: int, todo: list[ClusterTask]) -> None:
+        """The next task of ``todo`` to the idle worker ``w`` (back to ``todo`` when it is
+        gone: another worker takes it)."""
+        if not todo:
+            return
+        t = todo.pop(0)
+        path = self.dir / f"task{t.k}.pkl"
+        with open(path, "wb") as f:
+            pickle.dump(t, f, protocol=pickle.HIGHEST_PROTOCOL)
+        if self._send(w, f"{t.k} {path}"):
+            self._busy[w] = t.k
+            self._started[w] = time.monotonic()
+            if t.await_principal_points:
+                self._awaiting.add(w)
+        else:
+            todo.insert(0, t)
+
+    def start(self, tasks: list[ClusterTask]) -> list[ClusterTask]:
+        """Hand one task to each idle worker now (before ``run``: while this process works
+        on something else, e.g. the first cluster); returns the tasks not handed out."""
+        todo = list(tasks)
+        for w in range(len(self.procs)):
+            if w not in self._busy:
+                self._give(w, todo)
+        return todo
+
+    def decide(self, test: dict | None) -> None:
+        """The principal-point decision to every worker whose task awaits it."""
+        path = "-"
+        if test is not None:
+            path = str(self.dir / "principal_points.pkl")
+            with open(path, "wb") as f:
+                pickle.dump(test, f, protocol=pickle.HIGHEST_PROTOCOL)
+        for w in sorted(self._awaiting):
+            self._send(w, f"pp {path}")  # (a dead worker: its end is seen by run)
+        self._awaiting.clear()
+
     def run(self, tasks: list[ClusterTask], on_done=None,
             timeout_s: float | None = None) -> dict[int, ClusterOutcome]:
-        """Every task on the first free worker; ``on_done(k, outcome)`` as each finishes.
-        Returns k -> outcome (a cluster whose worker died or failed has ``error`` set).
-        ``timeout_s``: a worker that has not answered its task within it is killed (a hang:
-        a deadlock, a runaway solver) and its cluster given up, not run again (None or 0:
-        no limit)."""
+        """Every task on the first free worker, after those ``start`` handed out;
+        ``on_done(k, outcome)`` as each finishes.  Returns k -> outcome (a cluster whose
+        worker died or failed has ``error`` set).  ``timeout_s``: a worker that has not
+        answered its task within it (counted from the hand-over) is killed (a hang: a
+        deadlock, a runaway solver) and its cluster given up, not run again (None or 0: no
+        limit)."""
         import selectors
 
+        if self._awaiting:
+            raise RuntimeError("decide() must answer the started tasks before run()")
         todo = list(tasks)
-        busy: dict[int, int] = {}  # worker -> k
         out: dict[int, ClusterOutcome] = {}
         sel = selectors.DefaultSelector()
         for w, p in enumerate(self.procs):
-            sel.register(p.stdout, selectors.EVENT_READ, w)
+            if p.poll() is None or w in self._busy:
+                sel.register(p.stdout, selectors.EVENT_READ, w)
         try:
-            return self._run(todo, busy, out, sel, on_done, timeout_s)
+            return self._run(todo, out, sel, on_done, timeout_s)
         finally:
             sel.close()
 
-    def _run(self, todo, busy, out, sel, on_done, timeout_s) -> dict[int, ClusterOutcome]:
+    def _run(self, todo, out, sel, on_done, timeout_s) -> dict[int, ClusterOutcome]:
         timeout_s = timeout_s or None  # (0: no limit, as None)
-        started: dict[int, float] = {}  # worker -> when its task was given
+        busy, started = self._busy, self._started
         timed_out = False
+
         def give(w: int) -> None:
-            if not todo:
-                return
-            t = todo.pop(0)
-            path = self.dir / f"task{t.k}.pkl"
-            with open(path, "wb") as f:
-                pickle.dump(t, f, protocol=pickle.HIGHEST_PROTOCOL)
-            try:
-                self.procs[w].stdin.write(f"{t.k} {path}\n")
-                self.procs[w].stdin.flush()
-                busy[w] = t.k
-                started[w] = time.monotonic()
-            except OSError:  # the worker is gone: the task goes to another one
-                todo.insert(0, t)
+            self._give(w, todo)
 
         for w in range(len(self.procs)):
-            give(w)
+            if w not in busy and self.procs[w].poll() is None:
+                give(w)
         while busy:
             wait = None
             if timeout_s is not None:
@@ -254,6 +306,18 @@ class ClusterPool:
         return out
 
 
+def _awaited_decision() -> dict | None:
+    """The parent's principal-point decision: the next ``pp`` line on stdin (blocks)."""
+    line = sys.stdin.readline()
+    key, _, path = line.strip().partition(" ")
+    if key != "pp":
+        raise RuntimeError(f"expected the principal-point decision, got {line!r}")
+    if path == "-":
+        return None
+    with open(path, "rb") as f:
+        return pickle.load(f)
+
+
 def _worker(job_path: str) -> int:
     import dataclasses
 
@@ -286,8 +350,10 @@ def _worker(job_path: str) -> int:
         database_copy = out_dir / f"database{os.getpid()}.db"
         shutil.copyfile(job.database_copy, database_copy)
     with quiet_pycolmap():
-        for line in sys.stdin:
+        while line := sys.stdin.readline():
             k_text, _, task_path = line.strip().partition(" ")
+            if k_text == "pp":  # a decision its last cluster ended without asking for
+                continue
             k = int(k_text)
             try:
                 with open(task_path, "rb") as f:
@@ -297,7 +363,9 @@ def _worker(job_path: str) -> int:
                                                             num_threads=job.threads))
                 m = reconstruct_cluster(task.k, task.image_ids, job.n_clusters, job.data,
                                         job.tracks, job.graph, job.F, options, timer,
-                                        database_copy, job.down_weighted)
+                                        database_copy, job.down_weighted,
+                                        _awaited_decision if task.await_principal_points
+                                        else None)
                 if m is not None:
                     m = _strip(m, out_dir / str(k))
                 with open(out_dir / f"{k}.pkl", "wb") as f:

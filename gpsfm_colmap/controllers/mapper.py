@@ -39,7 +39,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import SimpleNamespace
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
 
@@ -739,21 +739,35 @@ def reconstruct_component(
     data: DatabaseData, tracks: Tracks, graph: ViewGraph, F: dict[int, np.ndarray],
     options: MapperOptions, timer: StageTimer, database_copy: Path | None,
     down_weighted: frozenset = frozenset(), final_ba: bool = True,
+    decide_principal_points: Callable[[], dict | None] | None = None,
 ) -> ModelResult | None:
     """One view-graph component, stage by stage:
 
     projective reconstruction -> self-calibration -> upgrade choice -> metric refinement
     -> verification (-> once more from every valid triplet when no upgrade explains the
     images or the model fails verification) -> final BA (plain least squares).
+
+    ``decide_principal_points``: called (once) before the first upgrade choice, it gives the
+    principal-point test that decides for this component (a cluster's first cluster's; it may
+    block until that is known), or None to test here (controllers.cluster_pool).
     """
     problem = component_problem(data, tracks, graph, F, options, down_weighted)
     attempts = projective_attempts(options)
     best: ModelResult | None = None
     why = ""
+    decided: list = []  # the decision, once asked for
+
+    def decide(o: MapperOptions) -> MapperOptions:
+        if decide_principal_points is None:
+            return o
+        if not decided:
+            decided.append(decide_principal_points())
+        return o if decided[0] is None else _principal_points_decided(o, decided[0])
+
     for attempt, projective_options in enumerate(attempts):
         last = attempt == len(attempts) - 1
         m = _attempt(problem, projective_options, graph, data, options, timer, database_copy,
-                     last)
+                     last, decide)
         if m is not None:
             m.rebuilt_because = why
             if best is None or _agreement(m) > _agreement(best):
@@ -792,11 +806,13 @@ def reconstruct_cluster(
     k: int, image_ids: np.ndarray, n_clusters: int, data: DatabaseData, tracks: Tracks,
     graph: ViewGraph, F: dict[int, np.ndarray], options: MapperOptions, timer: StageTimer,
     database_copy: Path | None, down_weighted: frozenset = frozenset(),
+    decide_principal_points: Callable[[], dict | None] | None = None,
 ) -> ModelResult | None:
     """Cluster ``k`` of a partitioned component (``image_ids`` of the component's ``graph``)
     as a component of its own, without its final BA; None when it gives no verified model.
     pycolmap's random seed is set from ``options.seed`` and ``k``: the same model in this
-    process or in a worker (controllers.cluster_pool)."""
+    process or in a worker (controllers.cluster_pool).  ``decide_principal_points``: see
+    reconstruct_component."""
     import pycolmap
 
     pycolmap.set_random_seed((int(options.seed) + k) % 2**31)
@@ -804,7 +820,8 @@ def reconstruct_cluster(
     logger.info("%s: %d images", label, len(image_ids))
     try:
         m = reconstruct_component(data, tracks, graph.subgraph(image_ids), F, options, timer,
-                                  database_copy, down_weighted, final_ba=False)
+                                  database_copy, down_weighted, final_ba=False,
+                                  decide_principal_points=decide_principal_points)
     except Exception as e:  # one cluster's failure leaves its images to the others
         logger.warning("%s failed: %s: %s", label, type(e).__name__, e,
                        exc_info=logger.isEnabledFor(logging.DEBUG))
@@ -884,10 +901,20 @@ def cluster_stage(clusters: list, data: DatabaseData, tracks: Tracks, graph: Vie
 
     try:
         with timer("clusters"):
+            if pool is not None:
+                # The workers start on clusters 2, 3, ... now; each waits for the first
+                # cluster's principal-point decision before its upgrade choice (no core idles
+                # while the first cluster runs here).
+                left = pool.start([ClusterTask(k, clusters[k].image_ids, cluster_options,
+                                               await_principal_points=True)
+                                   for k in range(1, 1 + workers)])
+                started = set(range(1, 1 + workers)) - {t.k for t in left}
             models[0] = reconstruct_cluster(0, clusters[0].image_ids, K, data, tracks, graph,
                                             F, here(cluster_options), timer, database_copy,
                                             down_weighted)
             pp_test = models[0].principal_points if models[0] is not None else None
+            if pool is not None:
+                pool.decide(pp_test)
             if pp_test is not None:
                 # The first cluster's principal-point test decides for the others and the
                 # merge (one test instead of one per cluster: the same cameras).
@@ -904,7 +931,7 @@ def cluster_stage(clusters: list, data: DatabaseData, tracks: Tracks, graph: Vie
                     logger.info("clusters: %d/%d done (cluster %d: %s)", finished[0], K, k + 1,
                                 "a model" if outcome.model is not None else "no model")
                 outcomes = pool.run([ClusterTask(k, clusters[k].image_ids, cluster_options)
-                                     for k in range(1, K)], on_done=done,
+                                     for k in range(1, K) if k not in started], on_done=done,
                                     timeout_s=options.cluster_timeout_s)
                 for k, o in outcomes.items():
                     models[k] = o.model
@@ -1021,10 +1048,13 @@ def _agreement(m: ModelResult) -> float:
 
 def _attempt(problem: ComponentProblem, projective_options: ProjectiveOptions,
              graph: ViewGraph, data: DatabaseData, options: MapperOptions, timer: StageTimer,
-             database_copy: Path | None, last: bool) -> ModelResult | None:
+             database_copy: Path | None, last: bool,
+             decide: Callable[[MapperOptions], MapperOptions] = lambda o: o
+             ) -> ModelResult | None:
     """One projective reconstruction, its metric upgrade, refinement and verification; None
     when it places too few images, when no upgrade explains the images (unless ``last``) or
-    when nothing is left to refine."""
+    when nothing is left to refine.  ``decide``: the options with the principal-point
+    decision, applied from the upgrade choice on (the stages before do not use it)."""
     image_ids = problem.image_ids
     with timer("projective reconstruction"):
         proj = projective_stage(problem, projective_options)
@@ -1034,6 +1064,7 @@ def _attempt(problem: ComponentProblem, projective_options: ProjectiveOptions,
         return None
     with timer("self-calibration"):
         sc = self_calibration_stage(problem, proj, data, options)
+    options = decide(options)
     with timer("upgrade choice"):
         choice = choose_upgrade(problem, proj, sc, data, options)
     if choice.projective is not None:  # the consistent block's upgrade: its views only
