@@ -9,7 +9,6 @@ import pycolmap
 import pytest
 
 from gpsfm_colmap.estimators.cluster_merge import ClusterMergeOptions, merge_clusters
-from gpsfm_colmap.estimators.metric_ba import MetricBAOptions
 from gpsfm_colmap.estimators.registration import deregister_images
 from gpsfm_colmap.processors.partition import (
     PartitionOptions,
@@ -210,6 +209,7 @@ def partitioned_run(tmp_path_factory):
 
 
 def test_partitioned_component_is_one_verified_model(partitioned_run):
+    from gpsfm_colmap.controllers.mapper import MapperOptions
     from gpsfm_colmap.evaluation import compare_to_ground_truth
 
     result, truth = partitioned_run
@@ -224,13 +224,14 @@ def test_partitioned_component_is_one_verified_model(partitioned_run):
     assert acc["rot_median_deg"] < 0.2
     assert acc["focal_median_rel"] < 0.01
     assert "partition" in result.times and "cluster merge" in result.times
-    # The merged model's BA has the merge's loss scale, the clusters' BAs the metric BA's.
-    merged_bas = [r["ba"] for r in m.metric.rounds]
-    assert merged_bas and all(b["loss_scale"] == ClusterMergeOptions().loss_scale
-                              for b in merged_bas)
-    assert all(r["ba"]["loss_scale"] == MetricBAOptions().loss_scale
+    # The merged model's BA stops at the merge's tolerance, the clusters' at the mapper's.
+    merged_tol = ClusterMergeOptions().function_tolerance
+    cluster_tol = MapperOptions().metric_ba.function_tolerance
+    assert merged_tol != cluster_tol
+    assert m.metric.rounds and all(r["ba"]["function_tolerance"] == merged_tol
+                                   for r in m.metric.rounds)
+    assert all(r["ba"]["function_tolerance"] == cluster_tol
                for c in m.clusters for r in c.metric.rounds)
-    assert ClusterMergeOptions().loss_scale != MetricBAOptions().loss_scale
     # The first cluster tested the principal points; the workers' clusters, started before
     # that test was done, waited for its decision instead of testing themselves.
     assert m.clusters[0].principal_points is not None
@@ -365,10 +366,11 @@ def test_pool_survives_a_dead_worker():
     assert all(o.model is None and not o.error for k, o in out.items() if k not in dead)
 
 
-def test_pool_decision_reaches_only_the_tasks_that_await_it():
-    """Tasks handed out before the decision wait for it; a worker whose task ended before it
-    asked (here: the job has no data, so the cluster fails at once) skips the line and takes
-    its next task."""
+def test_pool_skips_a_decision_its_task_did_not_ask_for():
+    """``start`` hands one task to each worker and ``run`` refuses to go on before ``decide``;
+    a worker whose task ended before it asked for the decision (here: the job has no data, so
+    the cluster fails at once) skips the ``pp`` line and takes its next task.  (That a waiting
+    cluster gets the decision: test_partitioned_component_is_one_verified_model.)"""
     from gpsfm_colmap.controllers.cluster_pool import ClusterJob, ClusterPool, ClusterTask
     from gpsfm_colmap.controllers.mapper import MapperOptions
 

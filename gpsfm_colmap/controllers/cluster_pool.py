@@ -20,12 +20,15 @@ The tasks handed out while the parent still reconstructs the first cluster (``st
 after their projective reconstruction and self-calibration, for its principal-point decision:
 the line ``pp TEST`` (a pickle of the test, or ``-`` for none), which the parent sends
 (``decide``) when the first cluster is done.  A worker whose cluster ended before it asked
-skips the line.  So no core waits for the first cluster, and every cluster's model is the one
-it would have had with the decision in its options from the start.
+skips the line.  So the workers' start-up and those clusters' projective reconstructions
+overlap the first cluster, and every cluster's model is the one it would have had with the
+decision in its options from the start (the stages before the upgrade choice do not use it).
+A task's time limit counts from its hand-over, or for a waiting one from the decision.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import os
 import pickle
@@ -181,19 +184,20 @@ class ClusterPool:
         except (OSError, ValueError):  # (ValueError: its pipe was closed)
             return False
 
-    def _give(self, w: int, todo: list[ClusterTask]) -> None:
+    def _give(self, w: int, todo: list[ClusterTask], awaiting: bool = False) -> None:
         """The next task of ``todo`` to the idle worker ``w`` (back to ``todo`` when it is
-        gone: another worker takes it)."""
+        gone: another worker takes it); ``awaiting``: it waits for ``decide`` (only
+        ``start``'s tasks do: a task ``run`` hands out has its decision in its options)."""
         if not todo:
             return
-        t = todo.pop(0)
+        t = dataclasses.replace(todo.pop(0), await_principal_points=awaiting)
         path = self.dir / f"task{t.k}.pkl"
         with open(path, "wb") as f:
             pickle.dump(t, f, protocol=pickle.HIGHEST_PROTOCOL)
         if self._send(w, f"{t.k} {path}"):
             self._busy[w] = t.k
             self._started[w] = time.monotonic()
-            if t.await_principal_points:
+            if awaiting:
                 self._awaiting.add(w)
         else:
             todo.insert(0, t)
@@ -204,7 +208,7 @@ class ClusterPool:
         todo = list(tasks)
         for w in range(len(self.procs)):
             if w not in self._busy:
-                self._give(w, todo)
+                self._give(w, todo, awaiting=True)
         return todo
 
     def decide(self, test: dict | None) -> None:
@@ -216,16 +220,17 @@ class ClusterPool:
                 pickle.dump(test, f, protocol=pickle.HIGHEST_PROTOCOL)
         for w in sorted(self._awaiting):
             self._send(w, f"pp {path}")  # (a dead worker: its end is seen by run)
+            self._started[w] = time.monotonic()  # (its time limit counts from now)
         self._awaiting.clear()
 
     def run(self, tasks: list[ClusterTask], on_done=None,
             timeout_s: float | None = None) -> dict[int, ClusterOutcome]:
-        """Every task on the first free worker, after those ``start`` handed out;
-        ``on_done(k, outcome)`` as each finishes.  Returns k -> outcome (a cluster whose
-        worker died or failed has ``error`` set).  ``timeout_s``: a worker that has not
-        answered its task within it (counted from the hand-over) is killed (a hang: a
-        deadlock, a runaway solver) and its cluster given up, not run again (None or 0: no
-        limit)."""
+        """Every task on the first free worker, after those ``start`` handed out (their
+        outcomes are returned too); ``on_done(k, outcome)`` as each finishes.  Returns k ->
+        outcome (a cluster whose worker died or failed has ``error`` set).  ``timeout_s``: a
+        worker that has not answered its task within it (counted from the hand-over, for a
+        task of ``start`` from ``decide``) is killed (a hang: a deadlock, a runaway solver)
+        and its cluster given up, not run again (None or 0: no limit)."""
         import selectors
 
         if self._awaiting:
@@ -307,11 +312,15 @@ class ClusterPool:
 
 
 def _awaited_decision() -> dict | None:
-    """The parent's principal-point decision: the next ``pp`` line on stdin (blocks)."""
+    """The parent's principal-point decision: the next ``pp`` line on stdin (blocks).  Any
+    other line (or the pipe's end) means the protocol is lost: the worker ends at once, and
+    the parent runs its cluster again itself (as for a worker that died)."""
     line = sys.stdin.readline()
     key, _, path = line.strip().partition(" ")
     if key != "pp":
-        raise RuntimeError(f"expected the principal-point decision, got {line!r}")
+        logger.error("expected the principal-point decision, got %r; worker ends", line)
+        logging.shutdown()
+        os._exit(3)
     if path == "-":
         return None
     with open(path, "rb") as f:

@@ -242,11 +242,13 @@ class MapperOptions:
     #: same from run to run.
     cluster_workers: int = 0
     #: A cluster whose worker has not answered within this many seconds (counted from when
-    #: the task was handed over, a fresh worker's start-up included) is given up: the worker
-    #: killed, the cluster's images placed by absolute pose like a failed cluster's, so a hang
-    #: costs this long, not the run.  The slowest cluster measured (clusters of 30-32 images,
-    #: 198 to 1008 images in all) took 40 s; raise it together with ``--leaf_max_num_images``.  The
-    #: first cluster, which runs in this process, has no limit.  0: no limit.
+    #: the task was handed over, a fresh worker's start-up included; for the clusters handed
+    #: over while the first runs here, from its principal-point decision) is given up: the
+    #: worker killed, the cluster's images placed by absolute pose like a failed cluster's, so
+    #: a hang costs this long, not the run.  The slowest cluster measured (clusters of 30-32
+    #: images, 198 to 1008 images in all) took 40 s; raise it together with
+    #: ``--leaf_max_num_images``.  The first cluster, which runs in this process, has no limit.
+    #: 0: no limit.
     cluster_timeout_s: float = 600.0
 
     def validate(self) -> None:
@@ -747,9 +749,11 @@ def reconstruct_component(
     -> verification (-> once more from every valid triplet when no upgrade explains the
     images or the model fails verification) -> final BA (plain least squares).
 
-    ``decide_principal_points``: called (once) before the first upgrade choice, it gives the
-    principal-point test that decides for this component (a cluster's first cluster's; it may
-    block until that is known), or None to test here (controllers.cluster_pool).
+    ``decide_principal_points``: called at most once, before the first upgrade choice (not
+    at all when no attempt gets that far); it returns the principal-point test that decides
+    for this component (a cluster's: the first cluster's; it may block until that is known,
+    controllers.cluster_pool), or None when the component tests its own.  The final BA here
+    does not see that decision (the clusters, which get one, have none).
     """
     problem = component_problem(data, tracks, graph, F, options, down_weighted)
     attempts = projective_attempts(options)
@@ -903,8 +907,10 @@ def cluster_stage(clusters: list, data: DatabaseData, tracks: Tracks, graph: Vie
         with timer("clusters"):
             if pool is not None:
                 # The workers start on clusters 2, 3, ... now; each waits for the first
-                # cluster's principal-point decision before its upgrade choice (no core idles
-                # while the first cluster runs here).
+                # cluster's principal-point decision before its upgrade choice.  Their start-up
+                # and those clusters' projective reconstructions overlap the first cluster (the
+                # cores are shared by one process more meanwhile); before, every worker waited
+                # for the first cluster before it began.
                 left = pool.start([ClusterTask(k, clusters[k].image_ids, cluster_options,
                                                await_principal_points=True)
                                    for k in range(1, 1 + workers)])
@@ -1008,14 +1014,12 @@ def reconstruct_partitioned(
     choice = UpgradeChoice(merged.K, merged.R, merged.t, camera_params=merged.camera_params)
     # The merged cameras are the clusters' (each refined on its own images, the overlaps
     # aligned to 0.05–0.4°): the metric BA of all of them runs to Ceres' relative tolerance
-    # of 1e-6, not the 1e-3 that suffices after a BA of the core tracks, with its robust loss
-    # at the merge's scale (ClusterMergeOptions.loss_scale: 2 px converges in half the
-    # iterations of 1 px).
+    # of 1e-4 (ClusterMergeOptions.function_tolerance), not the 1e-3 that suffices after a BA
+    # of the core tracks.
     options = _with_principal_points(options, pp_test)
     options = dataclasses.replace(options, metric_ba=dataclasses.replace(
         options.metric_ba, function_tolerance=min(options.metric_ba.function_tolerance,
-                                                  options.cluster_merge.function_tolerance),
-        loss_scale=options.cluster_merge.loss_scale))
+                                                  options.cluster_merge.function_tolerance)))
     with timer("metric refinement"):
         try:
             metric = metric_refinement_stage(problem, proj, choice, data, options,

@@ -43,20 +43,19 @@ class ClusterMergeOptions:
     #: wrong upgrade that its own pairs cannot tell: 28 % off on a 30-image cluster of the
     #: 198-image survey, the right ones within 0.2 %).
     max_focal_difference: float = 0.02
-    #: Ceres' relative function tolerance of the merged model's metric BA.
-    function_tolerance: float = 1e-6
-    #: Scale (px) of the merged model's robust loss, in place of ``MetricBAOptions.loss_scale``
-    #: (1 px; the clusters keep it).  With 1 px noise a Cauchy loss at 1 px puts the inliers
-    #: where its curvature is negative: Ceres' corrected LM steps then predict half the
-    #: decrease they give (trust-region ratio 1.7–2.3 on every step) and converge linearly,
-    #: 26–42 iterations on the 198-image surveys.  At 2 px: 13–14, the same filter of the
-    #: seams' outliers (4 px) after it, and the final plain BA converged in 2 iterations
-    #: instead of 3–4.  The three surveys' merged + final BAs, offline from the same captured
-    #: input: 17.1 / 18.6 / 15.3 s → 9.5 / 9.7 / 9.7 s; rotation medians 0.02812 / 0.02956 /
-    #: 0.02626° → 0.02662 / 0.02907 / 0.02591°, position medians 38.1 / 42.0 / 38.9 mm →
-    #: 37.9 / 42.3 / 39.2 mm, the maxima as close.  2 px for every metric BA (the clusters'
-    #: too) lost one of the nine clusters of a 198-image survey: not done.
-    loss_scale: float = 2.0
+    #: Ceres' relative function tolerance of the merged model's metric BA (its Cauchy loss at
+    #: 1 px, as the clusters').  With 1 px keypoint noise most inliers lie where the loss
+    #: curves down: Ceres' corrected steps predict half the decrease they give (trust-region
+    #: ratio 1.7–2.3 on every step) and the BA converges linearly, its last ~2/3 of the
+    #: iterations changing the cost by less than 1e-4 each (31 of 31 at 198 images, seed 0).
+    #: Measured 2026-12-21 (session 13), the merged + final BA from the same captured input, 1e-6
+    #: against 1e-4: rotation / position medians 0.02812° / 38.1 mm → 0.02731 / 36.9, 0.02956 /
+    #: 42.0 → 0.02962 / 42.7, 0.02626 / 38.9 → 0.02703 / 39.8 (198 images, seeds 0-2), 0.02763
+    #: / 44.4 → 0.02709 / 42.6 (495), 0.02571 / 44.2 → 0.02588 / 45.1 (1008); time 26.6 → 15.6 s
+    #: at 495, 60.7 → 32.3 s at 1008.  1e-3 was worse (seed 0: 0.03000°; the session before:
+    #: 0.0343° on seed 2), and so was the loss at 2 px (faster at 1e-6, but 0.02688° / 46.5 mm at
+    #: 1008: it keeps the seams' outliers below the 4 px filter).  docs/scale.md has the table.
+    function_tolerance: float = 1e-4
 
 
 @dataclass

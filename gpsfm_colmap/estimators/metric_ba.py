@@ -347,7 +347,7 @@ def bundle_adjust(rec: pycolmap.Reconstruction, options: MetricBAOptions | None 
     The gauge is fixed by two camera poses (``BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD``);
     the intrinsics of ``constant_camera_ids`` are held.  Returns ``{"initial_cost",
     "final_cost", "iterations", "termination", "usable", "seconds", "num_residuals"}``
-    (Ceres costs: ½ Σ ρ(r²)), ``"loss"`` and ``"loss_scale"``.
+    (Ceres costs: ½ Σ ρ(r²)), ``"loss"``, ``"loss_scale"`` and ``"function_tolerance"``.
     """
     o = options or MetricBAOptions()
     bo = pycolmap.BundleAdjustmentOptions()
@@ -393,6 +393,7 @@ def bundle_adjust(rec: pycolmap.Reconstruction, options: MetricBAOptions | None 
         seconds=dt,
         loss=o.loss,
         loss_scale=float(o.loss_scale),
+        function_tolerance=float(o.function_tolerance),
     )
 
 
