@@ -232,6 +232,8 @@ def test_partitioned_component_is_one_verified_model(partitioned_run):
                                    for r in m.metric.rounds)
     assert all(r["ba"]["function_tolerance"] == cluster_tol
                for c in m.clusters for r in c.metric.rounds)
+    assert m.final_ba["function_tolerance"] == ClusterMergeOptions().final_function_tolerance
+    assert ClusterMergeOptions().final_function_tolerance < merged_tol
     # The first cluster tested the principal points; the workers' clusters, started before
     # that test was done, waited for its decision instead of testing themselves.
     assert m.clusters[0].principal_points is not None

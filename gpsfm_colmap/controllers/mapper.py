@@ -323,6 +323,8 @@ class ModelResult:
     merge: Any = None
     #: How the clusters were run (ClusterStageResult: worker failures, clusters run again).
     cluster_stage: Any = None
+    #: The last BA, plain least squares (metric_ba.final_bundle_adjustment's info), or None.
+    final_ba: dict | None = None
     #: Written to / returned by ``reconstruct`` (False: it failed verification and
     #: ``write_unverified`` is off; its images are then in ``MapperResult.unplaced``).
     written: bool = True
@@ -787,7 +789,7 @@ def reconstruct_component(
         return None
     if final_ba:
         with timer("final BA"):
-            final_bundle_adjustment(
+            best.final_ba = final_bundle_adjustment(
                 best.reconstruction,
                 _with_principal_points(options, best.principal_points).metric_ba)
     if best.reconstruction.num_reg_images() < options.min_model_size:
@@ -1038,7 +1040,8 @@ def reconstruct_partitioned(
                     metric=metric, verification=check, principal_points=pp_test,
                     clusters=models, merge=merged, cluster_stage=stage)
     with timer("final BA"):
-        final_bundle_adjustment(rec, options.metric_ba)
+        m.final_ba = final_bundle_adjustment(rec, dataclasses.replace(
+            options.metric_ba, function_tolerance=options.cluster_merge.final_function_tolerance))
     if rec.num_reg_images() < options.min_model_size:
         return None
     return m

@@ -47,7 +47,7 @@ class ClusterMergeOptions:
     #: 1 px, as the clusters').  With 1 px keypoint noise most inliers lie where the loss
     #: curves down: Ceres' corrected steps predict half the decrease they give (trust-region
     #: ratio 1.7–2.3 on every step) and the BA converges linearly, its last ~2/3 of the
-    #: iterations changing the cost by less than 1e-4 each (31 of 31 at 198 images, seed 0).
+    #: iterations changing the cost by less than 1e-4 each (21 of 31 at 198 images, seed 0).
     #: Measured 2026-12-21 (session 13), the merged + final BA from the same captured input, 1e-6
     #: against 1e-4: rotation / position medians 0.02812° / 38.1 mm → 0.02731 / 36.9, 0.02956 /
     #: 42.0 → 0.02962 / 42.7, 0.02626 / 38.9 → 0.02703 / 39.8 (198 images, seeds 0-2), 0.02763
@@ -56,6 +56,10 @@ class ClusterMergeOptions:
     #: 0.0343° on seed 2), and so was the loss at 2 px (faster at 1e-6, but 0.02688° / 46.5 mm at
     #: 1008: it keeps the seams' outliers below the 4 px filter).  docs/scale.md has the table.
     function_tolerance: float = 1e-4
+    #: The merged model's final plain BA (after the verification) to this tolerance: at 1e-4 it
+    #: stopped one iteration early at 1008 images (2 instead of 3), at 0.02728° / 49.5 mm
+    #: against 0.02588° / 45.1 mm.
+    final_function_tolerance: float = 1e-6
 
 
 @dataclass
