@@ -250,13 +250,9 @@ class ClusterPool:
         timeout_s = timeout_s or None  # (0: no limit, as None)
         busy, started = self._busy, self._started
         timed_out = False
-
-        def give(w: int) -> None:
-            self._give(w, todo)
-
         for w in range(len(self.procs)):
             if w not in busy and self.procs[w].poll() is None:
-                give(w)
+                self._give(w, todo)
         while busy:
             wait = None
             if timeout_s is not None:
@@ -290,7 +286,7 @@ class ClusterPool:
                 out[k] = o
                 if on_done:
                     on_done(k, o)
-                give(w)
+                self._give(w, todo)
             # Then (after any answer that came in time was read) the workers past the limit.
             late = [] if timeout_s is None else [
                 w for w in busy if time.monotonic() - started[w] > timeout_s]
@@ -328,8 +324,6 @@ def _awaited_decision() -> dict | None:
 
 
 def _worker(job_path: str) -> int:
-    import dataclasses
-
     from ..log import StageTimer, quiet_pycolmap
     from .mapper import _with_threads, reconstruct_cluster
 
