@@ -409,3 +409,47 @@ def test_pool_gives_up_a_cluster_whose_worker_hangs():
     assert hung == [1] and "no answer within 20 s" in out[1].error
     assert not out[1].retry  # (a hang is not run again in the parent)
     assert all(o.model is None and not o.error for k, o in out.items() if k != 1)
+
+
+def test_a_freeing_decision_applies_after_the_upgrade_choice(tmp_path, monkeypatch):
+    """The first cluster's test frees the principal points (forced here: the demo's are at the
+    centres): every later cluster has them freed from its upgrade choice on (the first tests
+    after its choice), refines them freed, and does not test them itself.  (Deciding after the
+    choice instead, as the first cluster does, moved the camera centres of four partitioned
+    Strecha runs by +1.6 to +3.4 %: docs/scale.md, session 14.)"""
+    from gpsfm_colmap.controllers import mapper
+    from gpsfm_colmap.controllers.demo import make_demo_database
+    from gpsfm_colmap.controllers.mapper import MapperOptions, run_mapper
+
+    tests, in_choice, in_refinement = [], [], []
+    real_check, real_choose = mapper.check_principal_points, mapper.choose_upgrade
+    real_refine = mapper.metric_refinement_stage
+
+    def freeing(rec, cams, o):
+        info = real_check(rec, cams, o)
+        tests.append(info)
+        return dict(info, free=True)
+
+    def choose(problem, proj, sc, data, options):
+        in_choice.append(options.metric_ba.refine_principal_point)
+        return real_choose(problem, proj, sc, data, options)
+
+    def refine(problem, proj, choice, data, options, *args, **kwargs):
+        in_refinement.append((options.metric_ba.refine_principal_point,
+                              options.metric_ba.principal_point_camera_ids))
+        return real_refine(problem, proj, choice, data, options, *args, **kwargs)
+
+    monkeypatch.setattr(mapper, "check_principal_points", freeing)
+    monkeypatch.setattr(mapper, "choose_upgrade", choose)
+    monkeypatch.setattr(mapper, "metric_refinement_stage", refine)
+    make_demo_database(tmp_path / "database.db", num_images=24, seed=0)
+    options = MapperOptions(cluster_workers=1, partition=PartitionOptions(
+        leaf_max_num_images=8, image_overlap=6))
+    (m,) = run_mapper(tmp_path / "database.db", options).models
+    K = len(m.clusters)
+    assert K >= 3 and len(tests) == 1  # the first cluster's test only
+    assert in_choice == [False] + [True] * (K - 1)
+    # every cluster refined them freed (the first from its own test, the others from it),
+    # and the merged model too
+    assert len(in_refinement) == K + 1
+    assert all(free and ids == (1,) for free, ids in in_refinement), in_refinement

@@ -116,8 +116,15 @@ class MapperOptions:
     #: The projective BA with a Cauchy loss (2 px, then 0.5 px) instead of the paper's Huber
     #: (0.3, 0.01 px): wrong matches that survive the epipolar test (repeated structure) pull
     #: a Huber BA into a wrong minimum; a redescending loss ignores them (docs/method.md).
+    #: Its last stage stops, like the warm-up, at a relative cost decrease of 1e-3, not the
+    #: paper's 1e-4: at 0.5 px with ~1 px noise most inliers sit where the Cauchy loss is
+    #: concave and the steps shrink geometrically (castle-P30's last stage: 22 iterations
+    #: instead of 30, at a cost 0.7 % above; the 198-image surveys' clusters: 45–60 % fewer),
+    #: and the metric BAs that follow refine the cameras anyway: the models' medians moved by
+    #: −1 to −5 % on three surveys, by at most 1 % on the Strecha scenes (docs/scale.md).
     projective: ProjectiveOptions = field(default_factory=lambda: ProjectiveOptions(
-        loss_scale_px=(2.0, 0.5), ba=ProjectiveBAOptions(loss="cauchy")))
+        loss_scale_px=(2.0, 0.5), ba=ProjectiveBAOptions(loss="cauchy",
+                                                         function_tolerance=1e-3)))
     self_calibration: SelfCalibrationOptions = field(default_factory=SelfCalibrationOptions)
     #: When the whole projective frame has no consistent upgrade and its upgrade does not
     #: explain the images: try the upgrade of its largest block of co-visible views that has
