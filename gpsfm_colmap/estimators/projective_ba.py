@@ -100,6 +100,8 @@ class ProjectiveBAOptions:
     max_iterations: int = 100
     retriangulate: bool = True
     refine_iterations: int = 5
+    #: The paper's 1e-4 (the paper table runs it); the mapper's Cauchy BA stops at 1e-3
+    #: (MapperOptions.projective, docs/scale.md).
     function_tolerance: float = 1e-4
     gradient_tolerance: float = 1e-10
     parameter_tolerance: float = 1e-8
