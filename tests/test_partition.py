@@ -411,7 +411,7 @@ def test_pool_gives_up_a_cluster_whose_worker_hangs():
     assert all(o.model is None and not o.error for k, o in out.items() if k != 1)
 
 
-def test_a_freeing_decision_applies_after_the_upgrade_choice(tmp_path, monkeypatch):
+def test_a_freeing_decision_reaches_later_clusters_from_their_upgrade_choice(tmp_path, monkeypatch):
     """The first cluster's test frees the principal points (forced here: the demo's are at the
     centres): every later cluster has them freed from its upgrade choice on (the first tests
     after its choice), refines them freed, and does not test them itself.  (Deciding after the
