@@ -140,31 +140,76 @@ def _pp_of_params(rec, c, params):
     return np.asarray(params)[list(rec.cameras[c].principal_point_idxs())]
 
 
-def test_a_fixed_bundle_adjustment_stopped_early_does_not_free_it(tmp_path, monkeypatch):
-    """The ratio needs two optima: when the fixed BA stops short of its own (here cut to two
-    iterations; in practice Ceres' relative tolerance in a long valley), the free BA removes
-    the rest, principal point or not.  A third BA, fixed again from the free optimum, gives
-    the fixed optimum: a centred principal point stays.  (An off-centre one still freed after
-    the re-check: test_an_off_centre_principal_point_is_found and the Herz-Jesus test.)"""
+def _points(rec) -> np.ndarray:
+    return np.array([rec.points3D[i].xyz for i in sorted(rec.points3D)])
+
+
+def _recording(monkeypatch):
+    """metric_ba.bundle_adjust recording each call's options, its start and end (the points
+    and the principal points) and its result."""
     from gpsfm_colmap.estimators import metric_ba
 
     real = metric_ba.bundle_adjust
     calls = []
 
-    def first_cut_short(rec, options=None, **kw):
-        calls.append(options)
-        if len(calls) == 1:  # the test's first (fixed) BA
-            options = dataclasses.replace(options, max_num_iterations=2)
-        return real(rec, options, **kw)
+    def record(rec, options=None, **kw):
+        start = dict(xyz=_points(rec), pp={c: _pp_of(rec, c) for c in rec.cameras})
+        out = real(rec, options, **kw)
+        end = dict(xyz=_points(rec), pp={c: _pp_of(rec, c) for c in rec.cameras})
+        calls.append(dict(options=options, start=start, end=end, out=out))
+        return out
+
+    monkeypatch.setattr(metric_ba, "bundle_adjust", record)
+    return calls
+
+
+def test_the_fixed_bundle_adjustment_starts_from_the_free_optimum(tmp_path, monkeypatch):
+    """The ratio needs two optima.  From a start off both (the points moved), the free BA
+    runs first; the fixed one starts where it ended, the principal point put back, so it is
+    next to its own optimum: a fixed BA run first from such a start can stop on a slope that
+    the free BA then descends, principal point or not (the 98-image survey once freed a
+    centred principal point 11 px off that way)."""
+    from gpsfm_colmap.estimators import metric_ba
 
     db = tmp_path / "db.db"
     make_demo_database(db, num_images=8, seed=0)
     rec = pycolmap.Reconstruction(_run(db).reconstruction)
     rng = np.random.default_rng(0)
-    for point in rec.points3D.values():  # off the optimum: 2 iterations do not get back
+    for point in rec.points3D.values():
         point.xyz = point.xyz + rng.normal(0.0, 0.05, 3)
     cam_ids = list(rec.cameras)
-    monkeypatch.setattr(metric_ba, "bundle_adjust", first_cut_short)
+    centre = {c: _pp_of(rec, c) for c in cam_ids}
+    calls = _recording(monkeypatch)
     res = metric_ba.check_principal_points(rec, cam_ids, metric_ba.MetricBAOptions())
-    assert len(calls) == 3 and res["rechecked"]  # cut short: the first two said "free"
+    assert len(calls) == 2 and res["converged"]
+    free, fixed = calls
+    assert free["options"].refine_principal_point and not fixed["options"].refine_principal_point
+    assert any(np.linalg.norm(free["end"]["pp"][c] - centre[c]) > 1e-3 for c in cam_ids)
+    assert np.abs(free["end"]["xyz"] - free["start"]["xyz"]).max() > 1e-3
+    np.testing.assert_array_equal(fixed["start"]["xyz"], free["end"]["xyz"])
+    for c in cam_ids:
+        np.testing.assert_array_equal(fixed["start"]["pp"][c], centre[c])
+        np.testing.assert_array_equal(fixed["end"]["pp"][c], centre[c])
+    assert res["final_cost"] == free["out"]["final_cost"]
+    assert res["initial_cost"] == fixed["out"]["final_cost"]
     assert not res["free"] and res["statistic"] < res["threshold"]
+
+
+def test_no_test_without_converged_bundle_adjustments(tmp_path, monkeypatch):
+    """An off-centre principal point that the test frees (test_an_off_centre_principal_point
+    _is_found) stays fixed when the free BA has not converged within the cap: without an
+    optimum there is nothing to compare (the aerial surveys' BAs creep along a valley for
+    70-200 iterations), and no second BA is run."""
+    from gpsfm_colmap.estimators import metric_ba
+
+    db = tmp_path / "db.db"
+    make_demo_database(db, num_images=8, seed=0, principal_point_offset=(20, -15))
+    rec = pycolmap.Reconstruction(_run(db, principal_point_min_images=0).reconstruction)
+    cam_ids = list(rec.cameras)
+    uncapped = metric_ba.check_principal_points(rec, cam_ids, metric_ba.MetricBAOptions())
+    assert uncapped["converged"] and uncapped["free"]
+    calls = _recording(monkeypatch)
+    res = metric_ba.check_principal_points(
+        rec, cam_ids, metric_ba.MetricBAOptions(principal_point_test_max_iterations=1))
+    assert len(calls) == 1 and calls[0]["out"]["termination"] == "NO_CONVERGENCE"
+    assert not res["converged"] and not res["free"] and res["statistic"] == 0.0

@@ -1364,16 +1364,18 @@ def principal_point_stage(choice: UpgradeChoice, reg_ids: np.ndarray, data: Data
         logger.info("principal points refined: the core tracks tell them (%s from the image "
                     "centre; likelihood ratio %.3g > %.3g, %.2f s)", shifts, info["statistic"],
                     info["threshold"], info["seconds"])
+    elif not info["converged"]:
+        logger.info("principal points fixed at the image centres: the test's BAs did not "
+                    "converge in %d iterations (a long valley, as of nearly parallel views; "
+                    "free: %s)", o.principal_point_test_max_iterations, shifts)
     elif not info["within_limit"]:
         logger.warning("principal points fixed at the image centres: free, one moved more "
                        "than %.0f%% of its image (%s)", 100 * o.max_principal_point_shift,
                        shifts)
     else:
         logger.info("principal points fixed at the image centres: the core tracks do not tell "
-                    "them (likelihood ratio %.3g ≤ %.3g%s; free: %s)", info["statistic"],
-                    info["threshold"],
-                    ", after a fixed BA from the free optimum" if info["rechecked"] else "",
-                    shifts)
+                    "them (likelihood ratio %.3g ≤ %.3g; free: %s)", info["statistic"],
+                    info["threshold"], shifts)
     return info
 
 

@@ -80,6 +80,12 @@ class MetricBAOptions:
     #: point 1 % off by two orders of magnitude above the threshold, at a fraction of the
     #: cost of a survey's core (14k points at 98 images).
     principal_point_test_points: int = 3000
+    #: The test's BAs stop after this many iterations; a principal point whose free BA (or the
+    #: fixed one after it) has not converged by then stays fixed.  The Strecha scenes converge
+    #: in 6-18; the aerial surveys' nearly parallel views leave a long valley (focal length
+    #: against distance) that a BA creeps along for 70-200 iterations, 1-2 s, with the
+    #: principal point wandering 7-60 px and a ratio of 0-7 at its end.
+    principal_point_test_max_iterations: int = 50
     #: The principal points stay fixed when the test moves one farther than this fraction of
     #: the image's larger side (a lens shift or a crop beyond it is not estimated from the
     #: images; give it in the database).
@@ -529,21 +535,23 @@ def check_principal_points(rec: pycolmap.Reconstruction, camera_ids: Sequence[in
 
     Two converged BAs of a copy of ``rec`` (about ``options.principal_point_test_points`` of
     its points: each image's longest tracks) on the same observations, distortion as
-    ``options.refine_extra_params`` says: every principal point fixed (cost C0 over m scalar
-    residuals), then those of ``camera_ids`` free (every other camera's intrinsics held;
-    cost C1).  They are free for the rest of the refinement
-    (``"free"``) when the likelihood ratio m (C0 − C1) / C0 is above the χ² quantile of 2 k
-    degrees of freedom at ``options.principal_point_significance`` (k cameras) and no
-    principal point moved farther than ``options.max_principal_point_shift`` of its image's
-    larger side: a camera whose images do not tell its principal point from its rotation
-    (few or nearly parallel views) keeps the database's, as COLMAP's mappers keep it.
+    ``options.refine_extra_params`` says and every other camera's intrinsics held: the
+    principal points of ``camera_ids`` free (cost C1 over m scalar residuals), then fixed
+    again at the database's, starting from the free optimum (cost C0).  They are free for
+    the rest of the refinement (``"free"``) when the likelihood ratio m (C0 − C1) / C0 is
+    above the χ² quantile of 2 k degrees of freedom at ``options.principal_point_significance``
+    (k cameras) and no principal point moved farther than ``options.max_principal_point_shift``
+    of its image's larger side: a camera whose images do not tell its principal point from its
+    rotation (few or nearly parallel views) keeps the database's, as COLMAP's mappers keep it.
+
+    Both BAs stop after ``options.principal_point_test_max_iterations``; when either has not
+    converged by then there is no pair of optima to compare, and the principal points stay.
 
     Returns None when there is nothing to test, else ``{"free", "significant",
-    "within_limit", "statistic", "threshold", "shift_px" {camera_id: px}, "principal_point"
-    {camera_id: (x, y)}, "camera_params" {camera_id: (p,) all its parameters},
-    "initial_cost", "final_cost" (C0, C1), "rechecked" (a third BA, fixed again from the free
-    optimum, gave C0: done when the first two say "free"), "seconds", "reconstruction"`` (the
-    copy after the second BA: a start for the refinement)``}``.
+    "within_limit", "converged" (both BAs), "statistic", "threshold", "shift_px" {camera_id:
+    px}, "principal_point" {camera_id: (x, y)}, "camera_params" {camera_id: (p,) all its
+    parameters}, "initial_cost", "final_cost" (C0, C1), "seconds", "reconstruction"`` (the
+    copy after the free BA: a start for the refinement)``}``.
     """
     # scipy.special, not scipy.stats: the same quantile (chdtri = chi2.isf) without the 1 s
     # import of scipy.stats, a fifth of a small scene's run
@@ -561,51 +569,55 @@ def check_principal_points(rec: pycolmap.Reconstruction, camera_ids: Sequence[in
     # converged: the principal point moves slowly, and Ceres' 1e-3 would stop it half-way;
     # 1e-5 puts the statistic within ~0.1 of its limit on the Strecha core tracks (m ~ 1e4)
     converged = dataclasses.replace(o, function_tolerance=min(o.function_tolerance, 1e-5),
-                                    max_num_iterations=max(o.max_num_iterations, 200),
+                                    max_num_iterations=o.principal_point_test_max_iterations,
                                     refine_principal_point=False,
                                     principal_point_camera_ids=None)
-    fixed = bundle_adjust(rec, converged)
 
-    def pp(c: int) -> np.ndarray:
-        cam = rec.cameras[c]
+    def pp(r: pycolmap.Reconstruction, c: int) -> np.ndarray:
+        cam = r.cameras[c]
         return np.array([cam.principal_point_x, cam.principal_point_y])
 
-    pp0 = {c: pp(c) for c in camera_ids}
+    pp0 = {c: pp(rec, c) for c in camera_ids}
     others = sorted({int(rec.image(i).camera_id) for i in rec.reg_image_ids()}
                     - set(camera_ids))
+    # The ratio needs two optima.  The start (the upgrade choice's BA, stopped at 1e-3) may
+    # lie in a long valley (nearly parallel views: focal length against distance) that a BA
+    # creeps along, fixed or free, for 70-200 iterations; Ceres' relative tolerance can stop
+    # it there early, and a second BA then removes the rest of the valley with or without
+    # the principal point: fixed first, then free, once freed a centred principal point
+    # 11 px off on the 98-image survey (rotations 3x worse).  So the free BA runs first, and
+    # the fixed one from the free optimum, the principal point put back: next to its own
+    # optimum (5-21 iterations on the Strecha scenes and the surveys).  A BA that does not
+    # converge within the cap has found no optimum: no test.
     free = bundle_adjust(rec, dataclasses.replace(converged, refine_principal_point=True),
                          constant_camera_ids=others)
-    c0, c1, m = free["initial_cost"], free["final_cost"], free["num_residuals"]
-    statistic = float(m * (c0 - c1) / c0) if c0 > 0 else 0.0
-    threshold = float(chdtri(2 * len(camera_ids), o.principal_point_significance))
-    recheck = None
-    if statistic > threshold:
-        # The ratio holds for two optima.  A fixed BA that stopped on a slow slope (Ceres'
-        # relative tolerance, met in a long valley — a far upgrade of nearly parallel views)
-        # leaves cost that the free BA then removes with the rest of the valley, principal
-        # point or not: the 98-image survey (true principal point at the centre) freed it
-        # 11 px off, and its rotations came out 3x worse.  So fix it again from the free
-        # optimum, the principal point put back, and compare with the lower of the two.
-        again = pycolmap.Reconstruction(rec)
+    converged_both = free["termination"] != "NO_CONVERGENCE"
+    c0 = c1 = free["final_cost"]
+    if converged_both:  # (else no optimum to compare: fixed, without a second BA)
+        fixed_rec = pycolmap.Reconstruction(rec)
         for c in camera_ids:
-            again.cameras[c].principal_point_x, again.cameras[c].principal_point_y = pp0[c]
-        recheck = bundle_adjust(again, converged, constant_camera_ids=others)
-        if recheck["usable"] and np.isfinite(recheck["final_cost"]):
-            c0 = min(c0, recheck["final_cost"])
-            # (≥ 0: a fixed model is a special case of the free one, but the free BA too
-            # may stop short of its optimum)
-            statistic = max(0.0, float(m * (c0 - c1) / c0)) if c0 > 0 else 0.0
-    shift = {c: float(np.linalg.norm(pp(c) - pp0[c])) for c in camera_ids}
-    within = bool(fixed["usable"] and free["usable"]) and all(
+            cam = fixed_rec.cameras[c]
+            cam.principal_point_x, cam.principal_point_y = pp0[c]
+        fixed = bundle_adjust(fixed_rec, converged, constant_camera_ids=others)
+        converged_both = fixed["termination"] != "NO_CONVERGENCE" and fixed["usable"]
+        c0 = fixed["final_cost"]
+    m = free["num_residuals"]
+    # (≥ 0: a fixed model is a special case of the free one, but the free BA too may stop
+    # short of its optimum; a non-finite cost says nothing: fixed)
+    statistic = max(0.0, float(m * (c0 - c1) / c0)) if converged_both and \
+        np.isfinite(c0) and np.isfinite(c1) and c0 > 0 else 0.0
+    threshold = float(chdtri(2 * len(camera_ids), o.principal_point_significance))
+    shift = {c: float(np.linalg.norm(pp(rec, c) - pp0[c])) for c in camera_ids}
+    within = bool(free["usable"]) and all(
         np.isfinite(s) and s <= o.max_principal_point_shift *
         max(rec.cameras[c].width, rec.cameras[c].height) for c, s in shift.items())
     significant = statistic > threshold
     return dict(free=within and significant, significant=significant, within_limit=within,
-                statistic=statistic, threshold=threshold, shift_px=shift,
-                principal_point={c: tuple(pp(c)) for c in camera_ids},
+                converged=converged_both, statistic=statistic, threshold=threshold,
+                shift_px=shift, principal_point={c: tuple(pp(rec, c)) for c in camera_ids},
                 camera_params={c: np.array(rec.cameras[c].params) for c in camera_ids},
-                initial_cost=c0, final_cost=c1, rechecked=recheck is not None,
-                seconds=time.perf_counter() - t0, reconstruction=rec)
+                initial_cost=c0, final_cost=c1, seconds=time.perf_counter() - t0,
+                reconstruction=rec)
 
 
 def metric_refinement(rec: pycolmap.Reconstruction, options: MetricBAOptions | None = None,
