@@ -81,10 +81,10 @@ class MetricBAOptions:
     #: cost of a survey's core (14k points at 98 images).
     principal_point_test_points: int = 3000
     #: The test's BAs stop after this many iterations; a principal point whose free BA (or the
-    #: fixed one after it) has not converged by then stays fixed.  The Strecha scenes converge
-    #: in 6-18; the aerial surveys' nearly parallel views leave a long valley (focal length
-    #: against distance) that a BA creeps along for 70-200 iterations, 1-2 s, with the
-    #: principal point wandering 7-60 px and a ratio of 0-7 at its end.
+    #: fixed one after it) has not converged by then stays fixed.  The Strecha scenes' test
+    #: BAs converge in 10-18; the aerial surveys' nearly parallel views leave a long valley
+    #: (focal length against distance) that a BA creeps along for 75-200 iterations, 1-2 s,
+    #: with the principal point wandering 7-100 px and a ratio of 0-8 at its end.
     principal_point_test_max_iterations: int = 50
     #: The principal points stay fixed when the test moves one farther than this fraction of
     #: the image's larger side (a lens shift or a crop beyond it is not estimated from the
@@ -587,7 +587,7 @@ def check_principal_points(rec: pycolmap.Reconstruction, camera_ids: Sequence[in
     # the principal point: fixed first, then free, once freed a centred principal point
     # 11 px off on the 98-image survey (rotations 3x worse).  So the free BA runs first, and
     # the fixed one from the free optimum, the principal point put back: next to its own
-    # optimum (5-21 iterations on the Strecha scenes and the surveys).  A BA that does not
+    # optimum (8-21 iterations on the Strecha scenes and the surveys).  A BA that does not
     # converge within the cap has found no optimum: no test.
     free = bundle_adjust(rec, dataclasses.replace(converged, refine_principal_point=True),
                          constant_camera_ids=others)
