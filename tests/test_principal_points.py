@@ -144,9 +144,10 @@ def _points(rec) -> np.ndarray:
     return np.array([rec.points3D[i].xyz for i in sorted(rec.points3D)])
 
 
-def _recording(monkeypatch):
+def _recording(monkeypatch, caps=None):
     """metric_ba.bundle_adjust recording each call's options, its start and end (the points
-    and the principal points) and its result."""
+    and the principal points) and its result; ``caps`` {k: n}: the k-th call (0-based) stops
+    after n iterations."""
     from gpsfm_colmap.estimators import metric_ba
 
     real = metric_ba.bundle_adjust
@@ -154,6 +155,8 @@ def _recording(monkeypatch):
 
     def record(rec, options=None, **kw):
         start = dict(xyz=_points(rec), pp={c: _pp_of(rec, c) for c in rec.cameras})
+        if caps and len(calls) in caps:
+            options = dataclasses.replace(options, max_num_iterations=caps[len(calls)])
         out = real(rec, options, **kw)
         end = dict(xyz=_points(rec), pp={c: _pp_of(rec, c) for c in rec.cameras})
         calls.append(dict(options=options, start=start, end=end, out=out))
@@ -192,6 +195,11 @@ def test_the_fixed_bundle_adjustment_starts_from_the_free_optimum(tmp_path, monk
         np.testing.assert_array_equal(fixed["end"]["pp"][c], centre[c])
     assert res["final_cost"] == free["out"]["final_cost"]
     assert res["initial_cost"] == fixed["out"]["final_cost"]
+    for c in cam_ids:  # the estimate (the refinement's start when freed) is the free BA's
+        np.testing.assert_array_equal(res["principal_point"][c], free["end"]["pp"][c])
+        assert res["shift_px"][c] == pytest.approx(
+            np.linalg.norm(free["end"]["pp"][c] - centre[c]))
+        np.testing.assert_array_equal(_pp_of(res["reconstruction"], c), free["end"]["pp"][c])
     assert not res["free"] and res["statistic"] < res["threshold"]
 
 
@@ -199,7 +207,7 @@ def test_no_test_without_converged_bundle_adjustments(tmp_path, monkeypatch):
     """An off-centre principal point that the test frees (test_an_off_centre_principal_point
     _is_found) stays fixed when the free BA has not converged within the cap: without an
     optimum there is nothing to compare (the aerial surveys' BAs creep along a valley for
-    70-200 iterations), and no second BA is run."""
+    75-200 iterations), and no second BA is run; nor when the fixed BA after it has not."""
     from gpsfm_colmap.estimators import metric_ba
 
     db = tmp_path / "db.db"
@@ -213,3 +221,19 @@ def test_no_test_without_converged_bundle_adjustments(tmp_path, monkeypatch):
         rec, cam_ids, metric_ba.MetricBAOptions(principal_point_test_max_iterations=1))
     assert len(calls) == 1 and calls[0]["out"]["termination"] == "NO_CONVERGENCE"
     assert not res["converged"] and not res["free"] and res["statistic"] == 0.0
+    assert np.isnan(res["initial_cost"])  # no fixed BA, no C0
+    monkeypatch.undo()
+    # the fixed BA (from the free optimum) cut short: C0 is not an optimum either
+    calls = _recording(monkeypatch, caps={1: 1})
+    res = metric_ba.check_principal_points(rec, cam_ids, metric_ba.MetricBAOptions())
+    assert len(calls) == 2 and calls[1]["out"]["termination"] == "NO_CONVERGENCE"
+    assert not res["converged"] and not res["free"] and res["statistic"] == 0.0
+
+
+def test_the_test_needs_an_iteration():
+    from gpsfm_colmap.errors import UserError
+
+    options = MapperOptions()
+    options.metric_ba.principal_point_test_max_iterations = 0
+    with pytest.raises(UserError, match="principal_point_test_max_iterations must be at least"):
+        options.validate()

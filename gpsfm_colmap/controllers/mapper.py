@@ -285,6 +285,8 @@ class MapperOptions:
              "metric_ba.principal_point_significance must be in (0, 1)"),
             (self.metric_ba.max_principal_point_shift > 0,
              "metric_ba.max_principal_point_shift must be positive"),
+            (self.metric_ba.principal_point_test_max_iterations >= 1,
+             "metric_ba.principal_point_test_max_iterations must be at least 1"),
             (self.calibration_blocks.block_size >= 4,
              "calibration_blocks.block_size must be at least 4"),
             (self.calibration_blocks.growth > 0, "calibration_blocks.growth must be positive"),
@@ -1365,9 +1367,9 @@ def principal_point_stage(choice: UpgradeChoice, reg_ids: np.ndarray, data: Data
                     "centre; likelihood ratio %.3g > %.3g, %.2f s)", shifts, info["statistic"],
                     info["threshold"], info["seconds"])
     elif not info["converged"]:
-        logger.info("principal points fixed at the image centres: the test's BAs did not "
-                    "converge in %d iterations (a long valley, as of nearly parallel views; "
-                    "free: %s)", o.principal_point_test_max_iterations, shifts)
+        logger.info("principal points fixed at the image centres: the test's BAs found no "
+                    "optimum within %d iterations (a long valley, as of nearly parallel "
+                    "views; free: %s)", o.principal_point_test_max_iterations, shifts)
     elif not info["within_limit"]:
         logger.warning("principal points fixed at the image centres: free, one moved more "
                        "than %.0f%% of its image (%s)", 100 * o.max_principal_point_shift,

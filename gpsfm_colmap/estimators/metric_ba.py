@@ -545,13 +545,15 @@ def check_principal_points(rec: pycolmap.Reconstruction, camera_ids: Sequence[in
     rotation (few or nearly parallel views) keeps the database's, as COLMAP's mappers keep it.
 
     Both BAs stop after ``options.principal_point_test_max_iterations``; when either has not
-    converged by then there is no pair of optima to compare, and the principal points stay.
+    converged by then (or failed) there is no pair of optima to compare, and the principal
+    points stay at the database's.
 
     Returns None when there is nothing to test, else ``{"free", "significant",
-    "within_limit", "converged" (both BAs), "statistic", "threshold", "shift_px" {camera_id:
+    "within_limit", "converged" (both BAs at an optimum), "statistic", "threshold", "shift_px" {camera_id:
     px}, "principal_point" {camera_id: (x, y)}, "camera_params" {camera_id: (p,) all its
-    parameters}, "initial_cost", "final_cost" (C0, C1), "seconds", "reconstruction"`` (the
-    copy after the free BA: a start for the refinement)``}``.
+    parameters}, "initial_cost", "final_cost" (C0 — nan when the fixed BA was not run — and
+    C1), "seconds", "reconstruction"`` (the copy after the free BA: a start for the
+    refinement)``}``.
     """
     # scipy.special, not scipy.stats: the same quantile (chdtri = chi2.isf) without the 1 s
     # import of scipy.stats, a fifth of a small scene's run
@@ -582,28 +584,33 @@ def check_principal_points(rec: pycolmap.Reconstruction, camera_ids: Sequence[in
                     - set(camera_ids))
     # The ratio needs two optima.  The start (the upgrade choice's BA, stopped at 1e-3) may
     # lie in a long valley (nearly parallel views: focal length against distance) that a BA
-    # creeps along, fixed or free, for 70-200 iterations; Ceres' relative tolerance can stop
+    # creeps along, fixed or free, for 75-200 iterations; Ceres' relative tolerance can stop
     # it there early, and a second BA then removes the rest of the valley with or without
     # the principal point: fixed first, then free, once freed a centred principal point
     # 11 px off on the 98-image survey (rotations 3x worse).  So the free BA runs first, and
     # the fixed one from the free optimum, the principal point put back: next to its own
     # optimum (8-21 iterations on the Strecha scenes and the surveys).  A BA that does not
     # converge within the cap has found no optimum: no test.
+    def optimum(r: dict) -> bool:  # (NO_CONVERGENCE: the cap; FAILURE: Ceres gave up)
+        return r["usable"] and r["termination"] in ("CONVERGENCE", "USER_SUCCESS")
+
     free = bundle_adjust(rec, dataclasses.replace(converged, refine_principal_point=True),
                          constant_camera_ids=others)
-    converged_both = free["termination"] != "NO_CONVERGENCE"
-    c0 = c1 = free["final_cost"]
+    converged_both = optimum(free)
+    c0, c1 = float("nan"), free["final_cost"]
     if converged_both:  # (else no optimum to compare: fixed, without a second BA)
         fixed_rec = pycolmap.Reconstruction(rec)
         for c in camera_ids:
             cam = fixed_rec.cameras[c]
             cam.principal_point_x, cam.principal_point_y = pp0[c]
         fixed = bundle_adjust(fixed_rec, converged, constant_camera_ids=others)
-        converged_both = fixed["termination"] != "NO_CONVERGENCE" and fixed["usable"]
+        converged_both = optimum(fixed)
         c0 = fixed["final_cost"]
     m = free["num_residuals"]
     # (≥ 0: a fixed model is a special case of the free one, but the free BA too may stop
-    # short of its optimum; a non-finite cost says nothing: fixed)
+    # short of its optimum; a non-finite cost says nothing: fixed.  Not guarded: a fixed BA
+    # that Ceres' relative tolerance stops on a slope above its optimum — it starts next to
+    # it here — would make C0 too high.)
     statistic = max(0.0, float(m * (c0 - c1) / c0)) if converged_both and \
         np.isfinite(c0) and np.isfinite(c1) and c0 > 0 else 0.0
     threshold = float(chdtri(2 * len(camera_ids), o.principal_point_significance))
