@@ -549,11 +549,11 @@ def check_principal_points(rec: pycolmap.Reconstruction, camera_ids: Sequence[in
     points stay at the database's.
 
     Returns None when there is nothing to test, else ``{"free", "significant",
-    "within_limit", "converged" (both BAs at an optimum), "statistic", "threshold", "shift_px" {camera_id:
-    px}, "principal_point" {camera_id: (x, y)}, "camera_params" {camera_id: (p,) all its
-    parameters}, "initial_cost", "final_cost" (C0 — nan when the fixed BA was not run — and
-    C1), "seconds", "reconstruction"`` (the copy after the free BA: a start for the
-    refinement)``}``.
+    "within_limit", "converged" (both BAs at an optimum), "statistic", "threshold",
+    "shift_px" {camera_id: px}, "principal_point" {camera_id: (x, y)}, "camera_params"
+    {camera_id: (p,) all its parameters}, "initial_cost", "final_cost" (C0 — nan when the
+    fixed BA was not run — and C1), "seconds", "reconstruction"`` (the copy after the free
+    BA: a start for the refinement)``}``.
     """
     # scipy.special, not scipy.stats: the same quantile (chdtri = chi2.isf) without the 1 s
     # import of scipy.stats, a fifth of a small scene's run
