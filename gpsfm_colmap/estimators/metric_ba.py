@@ -575,11 +575,11 @@ def check_principal_points(rec: pycolmap.Reconstruction, camera_ids: Sequence[in
                                     refine_principal_point=False,
                                     principal_point_camera_ids=None)
 
-    def pp(r: pycolmap.Reconstruction, c: int) -> np.ndarray:
-        cam = r.cameras[c]
+    def pp(c: int) -> np.ndarray:
+        cam = rec.cameras[c]
         return np.array([cam.principal_point_x, cam.principal_point_y])
 
-    pp0 = {c: pp(rec, c) for c in camera_ids}
+    pp0 = {c: pp(c) for c in camera_ids}
     others = sorted({int(rec.image(i).camera_id) for i in rec.reg_image_ids()}
                     - set(camera_ids))
     # The ratio needs two optima.  The start (the upgrade choice's BA, stopped at 1e-3) may
@@ -614,14 +614,14 @@ def check_principal_points(rec: pycolmap.Reconstruction, camera_ids: Sequence[in
     statistic = max(0.0, float(m * (c0 - c1) / c0)) if converged_both and \
         np.isfinite(c0) and np.isfinite(c1) and c0 > 0 else 0.0
     threshold = float(chdtri(2 * len(camera_ids), o.principal_point_significance))
-    shift = {c: float(np.linalg.norm(pp(rec, c) - pp0[c])) for c in camera_ids}
+    shift = {c: float(np.linalg.norm(pp(c) - pp0[c])) for c in camera_ids}
     within = bool(free["usable"]) and all(
         np.isfinite(s) and s <= o.max_principal_point_shift *
         max(rec.cameras[c].width, rec.cameras[c].height) for c, s in shift.items())
     significant = statistic > threshold
     return dict(free=within and significant, significant=significant, within_limit=within,
                 converged=converged_both, statistic=statistic, threshold=threshold,
-                shift_px=shift, principal_point={c: tuple(pp(rec, c)) for c in camera_ids},
+                shift_px=shift, principal_point={c: tuple(pp(c)) for c in camera_ids},
                 camera_params={c: np.array(rec.cameras[c].params) for c in camera_ids},
                 initial_cost=c0, final_cost=c1, seconds=time.perf_counter() - t0,
                 reconstruction=rec)
