@@ -21,7 +21,19 @@ T = TypeVar("T")
 PLAIN_PROGRESS_INTERVAL_S = 5.0
 
 
+_progress_bars = True
+
+
+def disable_progress_bars() -> None:
+    """Plain progress lines instead of tqdm bars, even on a terminal (a worker process: several
+    workers' bars on one terminal would garble)."""
+    global _progress_bars
+    _progress_bars = False
+
+
 def _stderr_is_terminal() -> bool:
+    if not _progress_bars:
+        return False
     try:
         return sys.stderr.isatty()
     except (AttributeError, ValueError):

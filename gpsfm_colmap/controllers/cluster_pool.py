@@ -1,17 +1,18 @@
-"""The clusters of a partitioned component, reconstructed in parallel worker processes.
+"""The clusters of a partitioned component, reconstructed in parallel worker processes on this
+machine (a controllers.cluster_executor.ClusterExecutor).
 
 The clusters (processors.partition) are independent problems of a few dozen images, each too
 small to keep several cores busy (its projective BA, upgrade candidates and metric BAs are
 small), so the cores are used by running clusters side by side.  Each worker is a fresh
-interpreter, ``python -m gpsfm_colmap.controllers.cluster_pool JOB``, not a ``multiprocessing``
+interpreter, ``python -m gpsfm_colmap.controllers.cluster_worker JOB``, not a ``multiprocessing``
 child: forking a process whose numba/OpenMP and BLAS threads have started is unsafe, and the
 spawn and forkserver methods import the caller's main module again (a user's script without
 an ``if __name__ == "__main__"`` guard would run its mapping twice).
 
-Protocol: the parent pickles the job (database data, tracks, view graph, F's, the private
-database copy's path) once; each worker loads it, then reads task lines ``k TASK`` from stdin
-(``TASK``: a pickle of the cluster's image ids and options), reconstructs cluster ``k`` with
-the mapper's own ``reconstruct_cluster``, writes ``OUT/k.pkl`` (the ModelResult without its
+Protocol: the parent pickles the job (database data, tracks, view graph, F's, the options, the
+private database copy's path) once; each worker loads it, then reads task lines ``k TASK`` from
+stdin (``TASK``: a pickle of the cluster's image ids and decision), reconstructs cluster ``k``
+with the mapper's own ``reconstruct_cluster`` (controllers.cluster_worker), writes ``OUT/k.pkl`` (the ModelResult without its
 pycolmap objects, which do not pickle) and ``OUT/k/`` (its reconstruction, COLMAP binary) and
 answers ``k ok`` (or ``k error ...``) on stdout.  A worker that dies costs its cluster only:
 its images are left to the merge's absolute-pose registration, like a cluster that failed.
@@ -39,52 +40,14 @@ import subprocess
 import sys
 import tempfile
 import time
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from ..log import logger
+from .cluster_executor import ClusterJob, ClusterOutcome, ClusterTask
 
 
-@dataclass
-class ClusterJob:
-    """What every cluster of one component needs (pickled once for the workers)."""
-
-    data: Any  #: DatabaseData
-    tracks: Any  #: Tracks
-    graph: Any  #: ViewGraph of the component
-    F: dict
-    database_copy: Path | None
-    down_weighted: frozenset
-    n_clusters: int
-    threads: int = 1  #: threads of each worker (numba, BLAS, Ceres)
-    log_level: int = logging.INFO
-
-
-@dataclass
-class ClusterTask:
-    k: int
-    image_ids: np.ndarray
-    options: Any  #: MapperOptions
-    #: Wait for the parent's principal-point decision (the ``pp`` line) before the upgrade
-    #: choice: a task handed out before the first cluster, whose test decides, is done.
-    await_principal_points: bool = False
-
-
-@dataclass
-class ClusterOutcome:
-    model: Any = None  #: ModelResult | None
-    times: dict = field(default_factory=dict)
-    error: str = ""
-    #: The cluster was not run to its end through no fault of its own (its worker died: a
-    #: crash, killed for memory; or no worker was left) and may be run again in the parent.
-    #: Not after a timeout: what hung there may hang the parent too.
-    retry: bool = False
-
-
-def _strip(m: Any, folder: Path) -> Any:
+def strip_model(m: Any, folder: Path) -> Any:
     """``m`` with its reconstruction written to ``folder`` and detached (pycolmap objects do
     not pickle)."""
     folder.mkdir(parents=True, exist_ok=True)
@@ -97,7 +60,7 @@ def _strip(m: Any, folder: Path) -> Any:
     return m
 
 
-def _restore(m: Any, folder: Path) -> Any:
+def restore_model(m: Any, folder: Path) -> Any:
     import pycolmap
 
     rec = pycolmap.Reconstruction(str(folder))
@@ -118,6 +81,7 @@ class ClusterPool:
 
     def __init__(self, n: int, job: ClusterJob) -> None:
         self.n, self.job = n, job
+        self.workers, self.threads = n, job.threads
         self.procs: list[subprocess.Popen] = []
         self._busy: dict[int, int] = {}  # worker -> k of the task it holds
         self._started: dict[int, float] = {}  # worker -> when its task was handed over
@@ -141,7 +105,7 @@ class ClusterPool:
                     [root] + ([env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
             for _ in range(n):
                 self.procs.append(subprocess.Popen(
-                    [sys.executable, "-m", "gpsfm_colmap.controllers.cluster_pool",
+                    [sys.executable, "-m", "gpsfm_colmap.controllers.cluster_worker",
                      str(self.dir / "job.pkl")], stdin=subprocess.PIPE,
                     stdout=subprocess.PIPE, text=True, env=env, bufsize=1, cwd=self.dir))
         except BaseException:
@@ -211,7 +175,7 @@ class ClusterPool:
                 self._give(w, todo, awaiting=True)
         return todo
 
-    def decide(self, test: dict | None) -> None:
+    def decide(self, test: Any) -> None:
         """The principal-point decision to every worker whose task awaits it."""
         path = "-"
         if test is not None:
@@ -280,7 +244,7 @@ class ClusterPool:
                     with open(self.dir / f"{k}.pkl", "rb") as f:
                         o = pickle.load(f)
                     if o.model is not None:
-                        o.model = _restore(o.model, self.dir / str(k))
+                        o.model = restore_model(o.model, self.dir / str(k))
                 else:
                     o = ClusterOutcome(error=status)
                 out[k] = o
@@ -305,87 +269,3 @@ class ClusterPool:
             if on_done:
                 on_done(t.k, out[t.k])
         return out
-
-
-def _awaited_decision() -> dict | None:
-    """The parent's principal-point decision: the next ``pp`` line on stdin (blocks).  Any
-    other line (or the pipe's end) means the protocol is lost: the worker ends at once, and
-    the parent runs its cluster again itself (as for a worker that died)."""
-    line = sys.stdin.readline()
-    key, _, path = line.strip().partition(" ")
-    if key != "pp":
-        logger.error("expected the principal-point decision, got %r; worker ends", line)
-        logging.shutdown()
-        os._exit(3)
-    if path == "-":
-        return None
-    with open(path, "rb") as f:
-        return pickle.load(f)
-
-
-def _worker(job_path: str) -> int:
-    from ..log import StageTimer, quiet_pycolmap
-    from .mapper import _with_threads, reconstruct_cluster
-
-    # The answers go to a copy of the pipe the parent reads; anything a library prints to
-    # stdout goes to stderr instead.  Ctrl-C is the parent's to handle (it ends the workers).
-    proto = os.fdopen(os.dup(1), "w", buffering=1)
-    os.dup2(2, 1)
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    with open(job_path, "rb") as f:
-        job: ClusterJob = pickle.load(f)
-    from .. import log
-
-    log._stderr_is_terminal = lambda: False  # several workers' progress bars would garble
-    handler = logging.StreamHandler(sys.stderr)
-    handler.setFormatter(logging.Formatter(
-        f"[%(asctime)s %(levelname)s] [worker {os.getpid()}] %(message)s", "%H:%M:%S"))
-    logger.handlers[:] = [handler]
-    logger.setLevel(job.log_level)
-    logger.propagate = False
-    out_dir = Path(job_path).parent
-    # A copy of its own of the parent's private database (pycolmap opens it read-write; the
-    # parent's was written and closed before the pool started).
-    database_copy = None
-    if job.database_copy is not None:
-        import shutil
-
-        database_copy = out_dir / f"database{os.getpid()}.db"
-        shutil.copyfile(job.database_copy, database_copy)
-    with quiet_pycolmap():
-        while line := sys.stdin.readline():
-            k_text, _, task_path = line.strip().partition(" ")
-            if k_text == "pp":  # a decision its last cluster ended without asking for
-                continue
-            k = int(k_text)
-            try:
-                with open(task_path, "rb") as f:
-                    task: ClusterTask = pickle.load(f)
-                timer = StageTimer()
-                options = _with_threads(dataclasses.replace(task.options,
-                                                            num_threads=job.threads))
-                m = reconstruct_cluster(task.k, task.image_ids, job.n_clusters, job.data,
-                                        job.tracks, job.graph, job.F, options, timer,
-                                        database_copy, job.down_weighted,
-                                        _awaited_decision if task.await_principal_points
-                                        else None)
-                if m is not None:
-                    m = _strip(m, out_dir / str(k))
-                with open(out_dir / f"{k}.pkl", "wb") as f:
-                    pickle.dump(ClusterOutcome(m, timer.times), f,
-                                protocol=pickle.HIGHEST_PROTOCOL)
-                status = "ok"
-            except Exception as e:  # reported by the parent, which goes on without it
-                status = f"error {type(e).__name__}: {e}".replace("\n", " ")
-            proto.write(f"{k} {status}\n")
-            proto.flush()
-    return 0
-
-
-if __name__ == "__main__":
-    # The package's module, not this __main__ copy: what the worker pickles must name
-    # gpsfm_colmap.controllers.cluster_pool's classes (and a relative import cannot run here).
-    import importlib
-
-    sys.exit(importlib.import_module("gpsfm_colmap.controllers.cluster_pool")._worker(
-        sys.argv[1]))

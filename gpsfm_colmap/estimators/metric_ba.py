@@ -146,6 +146,23 @@ class MetricBAOptions:
     #: Print Ceres' summary.
     print_summary: bool = False
 
+    def validate(self) -> str:
+        """The first problem with these options, or ""."""
+        checks = [
+            (self.filter_max_reproj_error > 0, "filter_max_reproj_error must be positive"),
+            (0 <= self.filter_min_tri_angle < 90,
+             "filter_min_tri_angle must be in [0, 90) degrees"),
+            (self.principal_point_min_images >= 0,
+             "principal_point_min_images must be 0 or more"),
+            (0 < self.principal_point_significance < 1,
+             "metric_ba.principal_point_significance must be in (0, 1)"),
+            (self.max_principal_point_shift > 0,
+             "metric_ba.max_principal_point_shift must be positive"),
+            (self.principal_point_test_max_iterations >= 1,
+             "metric_ba.principal_point_test_max_iterations must be at least 1"),
+        ]
+        return next((message for ok, message in checks if not ok), "")
+
 
 # ---------------------------------------------------------------------------------------------
 # building the reconstruction
@@ -345,15 +362,49 @@ def build_reconstruction(
 # bundle adjustment and filtering
 
 
+@dataclass
+class BAReport:
+    """What one pycolmap bundle adjustment did (Ceres costs: ½ Σ ρ(r²))."""
+
+    initial_cost: float
+    final_cost: float
+    iterations: int
+    termination: str  #: Ceres' termination type (CONVERGENCE, NO_CONVERGENCE, FAILURE, ...)
+    usable: bool  #: Ceres' ``is_solution_usable``
+    num_residuals: int
+    seconds: float
+    loss: str
+    loss_scale: float
+    function_tolerance: float
+    #: Observations the filter after it removed (the final BA's; None: no filter ran).
+    filtered_observations: int | None = None
+
+
+@dataclass
+class PrincipalPointTest:
+    """The principal-point test (:func:`check_principal_points`) of one model."""
+
+    free: bool  #: significant and within the limit: the refinement frees them
+    significant: bool  #: the likelihood ratio above the χ² quantile
+    within_limit: bool  #: no principal point moved farther than the limit
+    converged: bool  #: both BAs at an optimum
+    statistic: float  #: the likelihood ratio m (C0 − C1) / C0
+    threshold: float  #: its χ² quantile
+    shift_px: dict[int, float]  #: camera_id -> how far its principal point moved (px)
+    principal_point: dict[int, tuple]  #: camera_id -> (x, y) after the free BA
+    camera_params: dict[int, np.ndarray]  #: camera_id -> (p,) all its parameters, free BA
+    initial_cost: float  #: C0, the fixed BA's (nan when it was not run)
+    final_cost: float  #: C1, the free BA's
+    seconds: float
+
+
 def bundle_adjust(rec: pycolmap.Reconstruction, options: MetricBAOptions | None = None,
                   refine_extra_params: bool | None = None,
-                  constant_camera_ids: Sequence[int] = ()) -> dict:
+                  constant_camera_ids: Sequence[int] = ()) -> BAReport:
     """One pycolmap bundle adjustment of all registered images and their points (in place).
 
     The gauge is fixed by two camera poses (``BundleAdjustmentGauge.TWO_CAMS_FROM_WORLD``);
-    the intrinsics of ``constant_camera_ids`` are held.  Returns ``{"initial_cost",
-    "final_cost", "iterations", "termination", "usable", "seconds", "num_residuals"}``
-    (Ceres costs: ½ Σ ρ(r²)), ``"loss"``, ``"loss_scale"`` and ``"function_tolerance"``.
+    the intrinsics of ``constant_camera_ids`` are held.
     """
     o = options or MetricBAOptions()
     bo = pycolmap.BundleAdjustmentOptions()
@@ -388,7 +439,7 @@ def bundle_adjust(rec: pycolmap.Reconstruction, options: MetricBAOptions | None 
     dt = time.perf_counter() - t0
     cs = getattr(summary, "ceres_summary", None)  # absent when there was nothing to solve
     nan = float("nan")
-    return dict(
+    return BAReport(
         initial_cost=float(cs.initial_cost) if cs is not None else nan,
         final_cost=float(cs.final_cost) if cs is not None else nan,
         iterations=int(cs.num_successful_steps + cs.num_unsuccessful_steps) if cs is not None
@@ -439,7 +490,7 @@ def triangulator_options(o: MetricBAOptions) -> pycolmap.IncrementalTriangulator
     return topt
 
 
-def _open_triangulator(rec: pycolmap.Reconstruction, database_path: str, o: MetricBAOptions):
+def open_triangulator(rec: pycolmap.Reconstruction, database_path: str, o: MetricBAOptions):
     """Correspondence graph (DatabaseCache), ObservationManager and IncrementalTriangulator over
     ``rec``, or ``None`` (with a logged reason) when the database does not fit ``rec``.
 
@@ -475,7 +526,7 @@ def _open_triangulator(rec: pycolmap.Reconstruction, database_path: str, o: Metr
 
 
 def final_bundle_adjustment(rec: pycolmap.Reconstruction, options: MetricBAOptions,
-                            obs_manager: Any = None) -> dict | None:
+                            obs_manager: Any = None) -> BAReport | None:
     """One BA with ``options.final_loss`` (the mapper's: plain least squares, as COLMAP's global
     BA) and the filter once more, in place; None when there is nothing to adjust.  The
     robust rounds of :func:`metric_refinement` have removed the outliers by then."""
@@ -484,11 +535,11 @@ def final_bundle_adjustment(rec: pycolmap.Reconstruction, options: MetricBAOptio
     o = dataclasses.replace(options, loss=options.final_loss)
     obs_manager = obs_manager or pycolmap.ObservationManager(rec)
     out = bundle_adjust(rec, o, refine_extra_params=o.refine_extra_params)
-    out["filtered_observations"] = int(
+    out.filtered_observations = int(
         obs_manager.filter_all_points3D(o.filter_max_reproj_error, o.filter_min_tri_angle))
     logger.info("metric BA, %s loss: cost %.4g → %.4g (%d it, %.2f s), %d observations "
-                "filtered", o.final_loss, out["initial_cost"], out["final_cost"],
-                out["iterations"], out["seconds"], out["filtered_observations"])
+                "filtered", o.final_loss, out.initial_cost, out.final_cost,
+                out.iterations, out.seconds, out.filtered_observations)
     return out
 
 
@@ -530,7 +581,8 @@ def _outside_longest_per_image(rec: pycolmap.Reconstruction, budget: int) -> lis
 
 
 def check_principal_points(rec: pycolmap.Reconstruction, camera_ids: Sequence[int],
-                          options: MetricBAOptions | None = None) -> dict | None:
+                          options: MetricBAOptions | None = None
+                          ) -> tuple[PrincipalPointTest, pycolmap.Reconstruction] | None:
     """Do the images tell the principal points of ``camera_ids``?  (``rec`` is not changed.)
 
     Two converged BAs of a copy of ``rec`` (about ``options.principal_point_test_points`` of
@@ -548,12 +600,8 @@ def check_principal_points(rec: pycolmap.Reconstruction, camera_ids: Sequence[in
     converged by then (or failed) there is no pair of optima to compare, and the principal
     points stay at the database's.
 
-    Returns None when there is nothing to test, else ``{"free", "significant",
-    "within_limit", "converged" (both BAs at an optimum), "statistic", "threshold",
-    "shift_px" {camera_id: px}, "principal_point" {camera_id: (x, y)}, "camera_params"
-    {camera_id: (p,) all its parameters}, "initial_cost", "final_cost" (C0 — nan when the
-    fixed BA was not run — and C1), "seconds", "reconstruction"`` (the copy after the free
-    BA: a start for the refinement)``}``.
+    Returns None when there is nothing to test, else the :class:`PrincipalPointTest` and the
+    copy of ``rec`` after the free BA (a start for the refinement).
     """
     # scipy.special, not scipy.stats: the same quantile (chdtri = chi2.isf) without the 1 s
     # import of scipy.stats, a fifth of a small scene's run
@@ -591,13 +639,13 @@ def check_principal_points(rec: pycolmap.Reconstruction, camera_ids: Sequence[in
     # the fixed one from the free optimum, the principal point put back: next to its own
     # optimum (8-21 iterations on the Strecha scenes and the surveys).  A BA that does not
     # converge within the cap has found no optimum: no test.
-    def optimum(r: dict) -> bool:  # (NO_CONVERGENCE: the cap; FAILURE: Ceres gave up)
-        return r["usable"] and r["termination"] in ("CONVERGENCE", "USER_SUCCESS")
+    def optimum(r: BAReport) -> bool:  # (NO_CONVERGENCE: the cap; FAILURE: Ceres gave up)
+        return r.usable and r.termination in ("CONVERGENCE", "USER_SUCCESS")
 
     free = bundle_adjust(rec, dataclasses.replace(converged, refine_principal_point=True),
                          constant_camera_ids=others)
     converged_both = optimum(free)
-    c0, c1 = float("nan"), free["final_cost"]
+    c0, c1 = float("nan"), free.final_cost
     if converged_both:  # (else no optimum to compare: fixed, without a second BA)
         fixed_rec = pycolmap.Reconstruction(rec)
         for c in camera_ids:
@@ -605,8 +653,8 @@ def check_principal_points(rec: pycolmap.Reconstruction, camera_ids: Sequence[in
             cam.principal_point_x, cam.principal_point_y = pp0[c]
         fixed = bundle_adjust(fixed_rec, converged, constant_camera_ids=others)
         converged_both = optimum(fixed)
-        c0 = fixed["final_cost"]
-    m = free["num_residuals"]
+        c0 = fixed.final_cost
+    m = free.num_residuals
     # (≥ 0: a fixed model is a special case of the free one, but the free BA too may stop
     # short of its optimum; a non-finite cost says nothing: fixed.  Not guarded: a fixed BA
     # that Ceres' relative tolerance stops on a slope above its optimum — it starts next to
@@ -615,16 +663,17 @@ def check_principal_points(rec: pycolmap.Reconstruction, camera_ids: Sequence[in
         np.isfinite(c0) and np.isfinite(c1) and c0 > 0 else 0.0
     threshold = float(chdtri(2 * len(camera_ids), o.principal_point_significance))
     shift = {c: float(np.linalg.norm(pp(c) - pp0[c])) for c in camera_ids}
-    within = bool(free["usable"]) and all(
+    within = bool(free.usable) and all(
         np.isfinite(s) and s <= o.max_principal_point_shift *
         max(rec.cameras[c].width, rec.cameras[c].height) for c, s in shift.items())
     significant = statistic > threshold
-    return dict(free=within and significant, significant=significant, within_limit=within,
-                converged=converged_both, statistic=statistic, threshold=threshold,
-                shift_px=shift, principal_point={c: tuple(pp(c)) for c in camera_ids},
-                camera_params={c: np.array(rec.cameras[c].params) for c in camera_ids},
-                initial_cost=c0, final_cost=c1, seconds=time.perf_counter() - t0,
-                reconstruction=rec)
+    test = PrincipalPointTest(
+        free=within and significant, significant=significant, within_limit=within,
+        converged=converged_both, statistic=statistic, threshold=threshold, shift_px=shift,
+        principal_point={c: tuple(pp(c)) for c in camera_ids},
+        camera_params={c: np.array(rec.cameras[c].params) for c in camera_ids},
+        initial_cost=c0, final_cost=c1, seconds=time.perf_counter() - t0)
+    return test, rec
 
 
 def metric_refinement(rec: pycolmap.Reconstruction, options: MetricBAOptions | None = None,
@@ -652,7 +701,7 @@ def metric_refinement(rec: pycolmap.Reconstruction, options: MetricBAOptions | N
     tri = None
     if database_path is not None and (o.complete_tracks or o.merge_tracks
                                       or o.triangulate_new_points):
-        tri = _open_triangulator(rec, database_path, o)
+        tri = open_triangulator(rec, database_path, o)
     obs_manager = tri["obs_manager"] if tri else pycolmap.ObservationManager(rec)
     # points behind a camera (from the projective stage's outliers) cannot be fixed by BA
     info["prefiltered_negative_depth"] = int(obs_manager.filter_observations_with_negative_depth())
@@ -698,8 +747,8 @@ def metric_refinement(rec: pycolmap.Reconstruction, options: MetricBAOptions | N
         info["rounds"].append(rinfo)
         logger.info("metric BA round %d: cost %.4g → %.4g (%d it, %.2f s), %d observations "
                     "filtered, %s; %d points, mean reprojection error %.3f px", r + 1,
-                    rinfo["ba"]["initial_cost"], rinfo["ba"]["final_cost"],
-                    rinfo["ba"]["iterations"], rinfo["ba"]["seconds"],
+                    rinfo["ba"].initial_cost, rinfo["ba"].final_cost,
+                    rinfo["ba"].iterations, rinfo["ba"].seconds,
                     rinfo["filtered_observations"],
                     ", ".join(f"{k} {rinfo[k]}" for k in ("triangulated", "completed", "merged")
                               if k in rinfo) or "no track completion",

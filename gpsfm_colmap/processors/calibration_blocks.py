@@ -58,6 +58,16 @@ class CalibrationBlockOptions:
     #: seeds come most co-visible first).
     max_seed_blocks: int = 32
 
+    def validate(self) -> str:
+        """The first problem with these options, or ""."""
+        if self.block_size < 4:
+            return "calibration_blocks.block_size must be at least 4"
+        if self.growth <= 0:
+            return "calibration_blocks.growth must be positive"
+        if not 0 < self.min_fraction <= 1:
+            return "calibration_blocks.min_fraction must be in (0, 1]"
+        return ""
+
 
 
 def covisibility(obs_view: np.ndarray, obs_point: np.ndarray, n_views: int) -> np.ndarray:
@@ -85,7 +95,7 @@ def largest_consistent_block(
     Args:
         C: (n, n) co-visibility of all views (:func:`covisibility`).
         views: (k,) the candidate view indices (the registered views).
-        calibrate: view indices (b,) -> a result with a ``reliable`` attribute
+        calibrate: view indices (b,) -> a result with a ``reliable`` attribute, or None (failed)
             (:class:`~gpsfm_colmap.estimators.self_calibration.SelfCalibrationResult`).
         options: :class:`CalibrationBlockOptions`.
 
@@ -112,7 +122,7 @@ def largest_consistent_block(
         covered[block] = True
         sc = calibrate(views[np.sort(block)])
         n_tried += 1
-        if not sc.reliable:
+        if sc is None or not sc.reliable:
             continue
         k = max(1, int(round(opt.growth * len(block))))
         while len(block) < len(views) and k >= 1:
@@ -121,7 +131,7 @@ def largest_consistent_block(
             grown = np.r_[block, add]
             sc2 = calibrate(views[np.sort(grown)])
             n_tried += 1
-            if sc2.reliable:
+            if sc2 is not None and sc2.reliable:
                 block, sc = grown, sc2
                 k = max(1, int(round(opt.growth * len(block))))
             else:  # the step took in an inconsistent view: smaller steps to the boundary

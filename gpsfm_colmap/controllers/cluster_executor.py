@@ -1,0 +1,81 @@
+"""What runs a partitioned component's clusters away from this process: the interface the
+partitioned mapper uses, and what travels through it.
+
+The mapper runs the first cluster itself while an executor starts on the next ones; those
+wait, after their projective reconstruction and self-calibration, for the first cluster's
+principal-point decision (``decide``); then ``run`` takes the rest, each on the first free
+worker.  A cluster whose worker died comes back with ``retry`` set and the mapper runs it
+itself.  controllers.cluster_pool is today's executor (worker processes on this machine).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+from typing import Callable, Protocol
+
+import numpy as np
+
+from ..estimators.metric_ba import PrincipalPointTest
+from ..scene.view_graph import ViewGraph
+from .finish import ComponentInputs
+from .options import MapperOptions
+from .results import ModelResult
+
+
+@dataclass
+class ClusterJob:
+    """What every cluster of one component needs (sent once to each worker)."""
+
+    inputs: ComponentInputs  #: the component's part of the run's inputs
+    graph: ViewGraph  #: the component's view graph
+    options: MapperOptions  #: the run's options, resolved (RunPlan.options)
+    n_clusters: int
+    threads: int = 1  #: threads of each worker (numba, BLAS, Ceres)
+    log_level: int = logging.INFO
+
+
+@dataclass
+class ClusterTask:
+    k: int
+    image_ids: np.ndarray  #: (n,) the cluster's images
+    #: The principal-point decision the cluster runs under (None: its own test, or awaited).
+    principal_points: PrincipalPointTest | None = None
+    #: Wait for the mapper's principal-point decision (``decide``) before the upgrade choice:
+    #: a task handed out before the first cluster, whose test decides, is done.
+    await_principal_points: bool = False
+
+
+@dataclass
+class ClusterOutcome:
+    model: ModelResult | None = None
+    times: dict[str, float] = field(default_factory=dict)  #: seconds per stage in the cluster
+    error: str = ""
+    #: The cluster was not run to its end through no fault of its own (its worker died: a
+    #: crash, killed for memory; or no worker was left) and may be run again by the mapper.
+    #: Not after a timeout: what hung there may hang the mapper too.
+    retry: bool = False
+
+
+class ClusterExecutor(Protocol):
+    """Runs clusters of one component on workers; a context manager."""
+
+    #: Workers: ``start`` hands out up to this many tasks.
+    workers: int
+    #: Threads of each worker: the mapper runs its own clusters with as many (the same
+    #: rounding wherever a cluster runs).
+    threads: int
+
+    def start(self, tasks: list[ClusterTask]) -> list[ClusterTask]:
+        """Hand one task to each idle worker now; returns the tasks not handed out."""
+
+    def decide(self, test: PrincipalPointTest | None) -> None:
+        """The principal-point decision to every task of ``start`` that awaits it."""
+
+    def run(self, tasks: list[ClusterTask],
+            on_done: Callable[[int, ClusterOutcome], None] | None = None,
+            timeout_s: float | None = None) -> dict[int, ClusterOutcome]:
+        """Every task (and those ``start`` handed out) to its end: k -> outcome."""
+
+    def close(self, kill: bool = False) -> None:
+        """End the workers (at once with ``kill``: the run is being abandoned)."""

@@ -1,0 +1,240 @@
+"""The metric upgrade the refinement starts from: self-calibration of the projective cameras
+(estimators.self_calibration), and when it is unreliable a choice among candidate upgrades —
+the largest consistently self-calibrating block of views (processors.calibration_blocks), the
+other candidates of self-calibration — each judged by a metric BA on the core tracks."""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ..estimators.metric_ba import BAReport, MetricBAOptions, bundle_adjust
+from ..estimators.metric_refinement import build_metric
+from ..estimators.self_calibration import (
+    SelfCalibrationOptions,
+    SelfCalibrationResult,
+    self_calibrate,
+)
+from ..estimators.triangulation import metric_cameras, triangulate_metric
+from ..io.database import DatabaseData
+from ..log import logger
+from ..scene.camera import mean_focal_length, principal_point
+from ..scene.component import ComponentProblem
+from .calibration_blocks import CalibrationBlockOptions, covisibility, largest_consistent_block
+
+
+@dataclass
+class UpgradeChoiceOptions:
+    """The upgrade choice's options (the mapper's, resolved for one run)."""
+
+    self_calibration: SelfCalibrationOptions = field(default_factory=SelfCalibrationOptions)
+    #: The metric BA that judges each candidate on the core tracks (the run's threads and
+    #: principal-point decision applied).
+    metric_ba: MetricBAOptions = field(default_factory=MetricBAOptions)
+    calibration_blocks: CalibrationBlockOptions = field(default_factory=CalibrationBlockOptions)
+    #: Try the largest consistent block (its other images must then be placed by absolute
+    #: pose in the metric stage: only with the mapper's ``register_images``).
+    use_blocks: bool = True
+    #: Other candidates of self-calibration tried when it finds no consistent upgrade.
+    max_candidates: int = 8
+    #: The smallest block worth upgrading alone.
+    min_model_size: int = 3
+    #: The projective core ran on a subset of the tracks (the candidates are judged on it);
+    #: False: self-calibration's upgrade, unjudged.
+    core_tracks: bool = True
+
+
+@dataclass
+class UpgradeCandidate:
+    method: str
+    explained: int  #: core observations within the filter threshold after a metric BA
+    core_observations: int = 0  #: core observations of its images
+    #: The upgrade of the largest consistently self-calibrating block (its images only).
+    block: bool = False
+
+
+@dataclass
+class UpgradeChoice:
+    """Which metric upgrade the metric refinement starts from, and the evidence."""
+
+    K: np.ndarray  #: (r, 3, 3) of the registered views
+    R: np.ndarray  #: (r, 3, 3)
+    t: np.ndarray  #: (r, 3)
+    candidates: list[UpgradeCandidate] = field(default_factory=list)
+    chosen: int = 0
+    core_observations: int = 0
+    core_ba: BAReport | None = None  #: the metric BA on the core tracks of the chosen upgrade
+    #: The chosen upgrade's pycolmap.Reconstruction of the core tracks after ``core_ba``.
+    core_reconstruction: Any = None
+    #: camera_id -> (p,) parameters the metric refinement starts from (the principal-point
+    #: test's: focal length, principal point and distortion fitted together; None: the
+    #: database's principal point, the chosen focal length, no distortion).
+    camera_params: dict[int, np.ndarray] | None = None
+    #: When the chosen upgrade is a consistent block's: the projective result with only the
+    #: block's views registered, and the block's SelfCalibrationResult.
+    projective: Any = None  #: ProjectiveResult (controllers.projective)
+    self_calibration: SelfCalibrationResult | None = None
+
+    @property
+    def explains_core(self) -> bool:
+        """More than half of its core observations within the filter threshold: a wrong
+        upgrade explains a few per cent (entry-P10: ≤ 9 % against 61–89 %)."""
+        if not self.candidates:
+            return True
+        c = self.candidates[self.chosen]
+        return c.explained >= 0.5 * c.core_observations
+
+
+def self_calibration_stage(problem: ComponentProblem, proj, data: DatabaseData,
+                           options: UpgradeChoiceOptions):
+    """The metric upgrade of the registered views (estimators.self_calibration)."""
+    sc = self_calibrate_views(problem, proj, data, options, np.flatnonzero(proj.registered))
+    if not sc.reliable:
+        logger.warning("self-calibration is unreliable for this component; the metric "
+                       "bundle adjustment may not recover")
+    return sc
+
+
+def consistent_block_stage(problem: ComponentProblem, proj, data: DatabaseData,
+                           options: UpgradeChoiceOptions):
+    """The self-calibration of the largest block of registered views that has a consistent
+    one (processors.calibration_blocks), with the projective result restricted to it (the
+    other views unplaced: the metric stage places them by absolute pose); None when no block
+    of ``calibration_blocks.min_fraction`` of the views is consistent."""
+    reg = np.flatnonzero(proj.registered)
+    co = problem.core_obs
+    C = covisibility(problem.obs_view[co], problem.core_index[problem.tracks.obs_track[co]],
+                     len(problem.image_ids))
+
+    def calibrate(views: np.ndarray):
+        with _QuietSelfCalibration():  # the blocks that fail say nothing new
+            try:
+                return self_calibrate_views(problem, proj, data, options, views)
+            except (RuntimeError, ValueError, np.linalg.LinAlgError) as e:
+                # (e.g. nearly collinear views: no start value): an inconsistent block
+                logger.debug("block of %d views: self-calibration failed (%s)", len(views), e)
+                return None
+
+    enough = max(options.min_model_size,
+                 int(np.ceil(options.calibration_blocks.min_fraction * len(reg))))
+    block, block_sc = largest_consistent_block(C, reg, calibrate, options.calibration_blocks,
+                                               enough=enough)
+    if block is None or len(block) < enough:
+        logger.info("no block of %.0f %% of the images self-calibrates consistently (largest "
+                    "%d of %d)", 100 * options.calibration_blocks.min_fraction,
+                    0 if block is None else len(block), len(reg))
+        return None
+    logger.info("self-calibration: the largest consistent block has %d of %d images (focal "
+                "length %s px); upgraded alone, the other %d images to be placed by absolute "
+                "pose on its points", len(block), len(reg),
+                ", ".join(f"{f:.1f}" for f in block_sc.focal if np.isfinite(f)),
+                len(reg) - len(block))
+    registered = np.zeros_like(proj.registered)
+    registered[block] = True
+    unplaced = dict(proj.unplaced)
+    unplaced.update({int(v): "outside the largest block of images that self-calibrates "
+                     "consistently" for v in reg if not registered[v]})
+    return block_sc, dataclasses.replace(proj, registered=registered, unplaced=unplaced)
+
+
+class _QuietSelfCalibration:
+    """Self-calibration's warnings off (the block search tries many blocks that fail)."""
+
+    def __enter__(self):
+        self.level = logger.level
+        logger.setLevel(max(self.level, logging.ERROR))
+
+    def __exit__(self, *exc):
+        logger.setLevel(self.level)
+
+
+def self_calibrate_views(problem: ComponentProblem, proj, data: DatabaseData,
+                         options: UpgradeChoiceOptions, views: np.ndarray):
+    """Self-calibration of the projective cameras of ``views`` (k,) sorted view indices, with
+    the core observations among them (for cheirality)."""
+    cam_ids = np.array([data.images[int(problem.image_ids[v])].camera_id for v in views])
+    uniq_cams, cam_index = np.unique(cam_ids, return_inverse=True)
+    pps = np.stack([principal_point(problem.cameras[v]) for v in views])
+    focal_prior = np.array([
+        mean_focal_length(data.cameras[c]) if data.cameras[c].has_prior_focal_length and
+        data.cameras[c].model_known else np.nan for c in uniq_cams
+    ])
+    pos = np.full(len(problem.image_ids), -1)
+    pos[views] = np.arange(len(views))
+    co = problem.core_obs
+    ov = problem.obs_view[co]
+    inside = pos[ov] >= 0
+    return self_calibrate(
+        proj.P[views], proj.X, principal_points=pps, image_sizes=problem.sizes[views],
+        camera_index=cam_index, focal_prior=focal_prior, options=options.self_calibration,
+        obs_image_index=pos[ov][inside],
+        obs_point_index=problem.core_index[problem.tracks.obs_track[co]][inside],
+    )
+
+
+def choose_upgrade(problem: ComponentProblem, proj, sc, data: DatabaseData,
+                   options: UpgradeChoiceOptions) -> UpgradeChoice:
+    """Self-calibration's upgrade; when it is unreliable, the first of these whose metric BA on
+    the core tracks explains half of its core observations (else the one that explains the
+    largest share; the images decide): self-calibration's own, the upgrade of the largest
+    consistently self-calibrating block (consistent_block_stage: its other images are placed
+    by absolute pose later), the other candidates (refined starts, then fixed focal
+    lengths)."""
+    if not options.core_tracks:
+        return UpgradeChoice(sc.K, sc.R, sc.t)
+    threshold = options.metric_ba.filter_max_reproj_error
+
+    def candidates():
+        yield sc, proj
+        if sc.reliable:
+            return
+        # (the block's other images must be placed by absolute pose in the metric stage)
+        if options.calibration_blocks.enabled and options.use_blocks:
+            block = consistent_block_stage(problem, proj, data, options)
+            if block is not None:
+                yield block
+        for alternative in sc.alternatives[:options.max_candidates]:
+            yield alternative, proj
+
+    choice = UpgradeChoice(sc.K, sc.R, sc.t)
+    best_rec, best_share = None, -1.0
+    for k, (cand, p) in enumerate(candidates()):
+        reg = np.flatnonzero(p.registered)
+        _, ov, ot, oxy = problem.registered_observations(p.registered)
+        in_core = problem.core[ot]
+        rec = build_metric(problem, p.registered, data, cand.K, cand.R, cand.t, threshold * 4,
+                            in_core=in_core)
+        pre = bundle_adjust(rec, options.metric_ba, refine_extra_params=False)
+        K, R, t = metric_cameras(rec, problem.image_ids[reg])
+        _, ok = triangulate_metric(K, R, t, problem.sizes[reg], ov, ot, oxy,
+                                   problem.tracks.n_tracks, threshold, obs_mask=in_core)
+        c = UpgradeCandidate(cand.method, int(ok.sum()), int(in_core.sum()),
+                             block=p is not proj)
+        choice.candidates.append(c)
+        if not sc.reliable:
+            logger.info("upgrade candidate %d (%s%s): %d of %d core observations within %.0f "
+                        "px after a metric BA (%d iterations, %.2f s)", k, cand.method,
+                        f", a block of {reg.size} images" if c.block else "", c.explained,
+                        c.core_observations, threshold, pre.iterations, pre.seconds)
+        share = c.explained / max(c.core_observations, 1)
+        if share > best_share:
+            choice.chosen, choice.K, choice.R, choice.t, choice.core_ba = k, K, R, t, pre
+            choice.core_observations = c.core_observations
+            choice.projective = p if c.block else None
+            choice.self_calibration = cand if c.block else None
+            choice.core_reconstruction = rec
+            best_rec, best_share = rec, share
+        if choice.explains_core:
+            break
+    if len(choice.candidates) > 1:  # a doubtful start: converge on the core tracks first
+        reg_ids = problem.image_ids[np.flatnonzero(
+            (choice.projective or proj).registered)]
+        choice.core_ba = bundle_adjust(best_rec, dataclasses.replace(
+            options.metric_ba, function_tolerance=1e-6, max_num_iterations=200),
+            refine_extra_params=False)
+        choice.K, choice.R, choice.t = metric_cameras(best_rec, reg_ids)
+    return choice
