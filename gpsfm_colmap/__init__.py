@@ -12,7 +12,7 @@ Public API (imported lazily, so ``import gpsfm_colmap`` stays cheap):
 from __future__ import annotations
 
 import importlib
-import zlib  # noqa: F401  (before pycolmap, whose bundled zlib breaks a later one: kernels.py)
+import zlib  # noqa: F401  (before pycolmap, whose own zlib breaks a later one: estimators.kernels)
 
 __version__ = "0.1.0"
 

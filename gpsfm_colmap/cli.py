@@ -244,16 +244,20 @@ _CLI_OPTIONS: list[tuple[str, str, str]] = [
 
 
 def cmd_inspect(args: argparse.Namespace) -> int:
+    from .controllers.options import MapperOptions
     from .io.database import check_lock_timeout, read_database
     from .processors.pair_filter import filter_pairs
     from .scene.tracks import build_tracks
     from .scene.view_graph import ViewGraph
 
+    # The mapper's read, pair filter and tracks with its default options (front_end.read_stage
+    # without its refusals: an empty database is shown, not refused), before EFNS.
+    options = MapperOptions()
+    options.read.lock_timeout_s = check_lock_timeout(args.database_lock_timeout)
     t0 = time.perf_counter()
-    timeout = check_lock_timeout(args.database_lock_timeout)
-    data = filter_pairs(read_database(args.database_path, timeout_s=timeout))
+    data = filter_pairs(read_database(args.database_path, options.read), options.pair_filter)
     t_read = time.perf_counter() - t0
-    tracks = build_tracks(data.keypoints, data.pairs)
+    tracks = build_tracks(data.keypoints, data.pairs, options.tracks)
     graph = ViewGraph.from_pairs(data.pairs)
     comps = graph.components()
     t_all = time.perf_counter() - t0

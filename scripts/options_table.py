@@ -14,12 +14,9 @@ import dataclasses
 import inspect
 import re
 import sys
-from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from gpsfm_colmap.cli import build_parser  # noqa: E402
-from gpsfm_colmap.controllers.mapper import MapperOptions  # noqa: E402
+from gpsfm_colmap.cli import build_parser
+from gpsfm_colmap.controllers.mapper import MapperOptions
 
 
 def cli_table(name: str) -> None:

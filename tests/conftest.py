@@ -1,16 +1,23 @@
 """Shared fixtures: the shared data (``../shared/data`` beside the repository, or
-``$GPSFM_SHARED_DATA``) and synthetic pycolmap databases.  Synthetic camera rings: synthetic.py."""
+``$GPSFM_SHARED_DATA``), synthetic pycolmap databases and edited copies of them.
+
+The tests' other helper modules: synthetic.py (cameras, points, visibility, projections),
+cli_outcomes.py (the command line run as a user runs it, and what it left behind)."""
 
 from __future__ import annotations
 
 import hashlib
 import os
+import shutil
+import sqlite3
 from pathlib import Path
 
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 STRECHA = ["fountain-P11", "Herz-Jesus-P8", "entry-P10"]
+#: COLMAP's pair_id = image_id1 * MAXID + image_id2.
+MAXID = 2147483647
 
 
 def _shared_data() -> Path:
@@ -78,3 +85,42 @@ def synthetic_db(tmp_path):
     path = tmp_path / "synthetic.db"
     rec = make_synthetic_database(path)
     return path, rec
+
+
+def pid_of(i: int, j: int) -> int:
+    """COLMAP's pair_id of images ``i``, ``j`` (in this order)."""
+    return i * MAXID + j
+
+
+def single_file(path: Path) -> Path:
+    """Fold a WAL database into one rollback-journal file (so copies and hashes are whole)."""
+    con = sqlite3.connect(path)
+    con.execute("PRAGMA wal_checkpoint(TRUNCATE)")
+    con.execute("PRAGMA journal_mode=DELETE")
+    con.close()
+    return path
+
+
+def variant(base: Path, dst: Path, *sql: tuple) -> Path:
+    """A copy of ``base`` with SQL statements ``(sql, params)`` or callables ``f(con)`` applied."""
+    shutil.copyfile(base, dst)
+    con = sqlite3.connect(dst)
+    for s in sql:
+        if callable(s):
+            s(con)
+        else:
+            con.execute(*s) if isinstance(s, tuple) else con.execute(s)
+    con.commit()
+    con.close()
+    return single_file(dst)
+
+
+@pytest.fixture(scope="module")
+def base(tmp_path_factory) -> Path:
+    """The demo database the cases edit (:func:`variant`): 8 images, 300 points, 1 px noise,
+    10 % wrong matches, one file."""
+    from gpsfm_colmap.controllers.demo import make_demo_database
+
+    d = tmp_path_factory.mktemp("base")
+    make_demo_database(d / "base.db", num_images=8, num_points=300, seed=1)
+    return single_file(d / "base.db")

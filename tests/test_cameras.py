@@ -13,14 +13,14 @@ from gpsfm_colmap.estimators.cameras import (
 from gpsfm_colmap.estimators.triangulation import triangulate_tracks
 from gpsfm_colmap.processors.triplet_cover import triplet_graph
 from gpsfm_colmap.scene.nview import NViewMatrix
-from synthetic import ring_cameras
+from synthetic import all_observations, project, ring_cameras, uniform_points
 
 
 def pixel_scene(n: int, seed: int, n_points: int = 60):
     """Cameras K[R|t] on a ring looking at the origin (pixel units) and points around it."""
     rng = np.random.default_rng(seed)
     P = ring_cameras(n, rng)
-    X = np.c_[rng.uniform(-1, 1, (n_points, 3)), np.ones(n_points)]
+    X = uniform_points(rng, n_points)
     return P, X
 
 
@@ -36,15 +36,13 @@ def reprojection_px(P_n, X_true):
     """
     Pt, Xt = X_true
     n, N = len(Pt), len(Xt)
-    v, t = np.repeat(np.arange(n), N), np.tile(np.arange(N), n)
-    proj = np.einsum("kij,kj->ki", Pt[v], Xt[t])
-    xy = proj[:, :2] / proj[:, 2:]
+    v, t = all_observations(n, N)
+    xy = project(Pt, Xt, v, t)
     xy_n = xy @ NORM[:2, :2].T + NORM[:2, 2]
     X, ok = triangulate_tracks(P_n, v, t, xy_n, N)
     assert ok.all()
     P_px = np.linalg.inv(NORM) @ P_n
-    rep = np.einsum("kij,kj->ki", P_px[v], X[t])
-    return np.abs(rep[:, :2] / rep[:, 2:] - xy).max()
+    return np.abs(project(P_px, X, v, t) - xy).max()
 
 
 @pytest.mark.parametrize("n", [3, 6])

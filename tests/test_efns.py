@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from gpsfm_colmap.estimators import efns, kernels
+from gpsfm_colmap.estimators import efns_numpy, kernels
 from gpsfm_colmap.estimators.efns import (
     EFNSOptions,
     efns_fundamental,
@@ -488,7 +488,7 @@ def test_compiled_route_is_the_default(monkeypatch):
     def fail(*args):
         raise AssertionError("numpy route used")
 
-    monkeypatch.setattr(efns, "_solve_numpy", fail)
+    monkeypatch.setattr(efns_numpy, "solve_numpy", fail)
     rng = np.random.default_rng(2)
     x1, x2, Ft = two_view_scene(rng, n=60)
     F, info = efns_fundamental(x1, x2)

@@ -63,7 +63,8 @@ print("admm", h(r.F), r.iterations, h(c), h(B))
 def test_compiled_and_cached_kernels_agree(tmp_path):
     """Two processes on one fresh numba cache: the first compiles every EFNS, BA and ADMM
     kernel, the second loads them.  With ``fastmath`` ``contract`` on the kernels this failed
-    (the compiled and the cached machine code differed; kernels.py's docstring, "Rounding")."""
+    (the compiled and the cached machine code differed; the kernels package docstring,
+    "Rounding")."""
     env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "cache"))
     env.pop("GPSFM_NO_NUMBA", None)
     tests = str(Path(__file__).parent)

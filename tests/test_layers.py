@@ -9,9 +9,9 @@ import itself and what its row lists, never what is above it:
 ``io/``            ``scene/`` (the reader reads; filters over what it read are processors)
 ``estimators/``    ``scene/``, ``io/``
 ``processors/``    ``scene/``, ``io/``, ``estimators/``
-``evaluation.py``  ``scene/`` only: it measures results beside the pipeline, and only the
+``evaluation/``    ``scene/`` only: it measures results beside the pipeline, and only the
                    top imports it
-top                everything: ``controllers/``, ``report.py``, ``cli.py``, ``__init__.py``,
+top                everything: ``controllers/``, ``report/``, ``cli.py``, ``__init__.py``,
                    ``__main__.py``
 =================  =================================================================
 

@@ -152,14 +152,19 @@ def test_image_in_no_triplet_is_placed_by_absolute_pose(tmp_path):
 
 
 def test_num_threads_reaches_the_stages_without_touching_the_callers_options():
-    from gpsfm_colmap.controllers.mapper import _with_threads
+    from gpsfm_colmap.controllers.plan import RunPlan
     from gpsfm_colmap.estimators import kernels
 
-    opts = MapperOptions(num_threads=2)
-    used = _with_threads(opts)
+    opts = MapperOptions(num_threads=2, seed=7)
+    plan = RunPlan.resolve(opts)
+    used = plan.options
     assert used.metric_ba.num_threads == 2
+    assert used.view_graph_cleaning.num_threads == 2
+    assert used.metric_ba.random_seed == 7
     assert used.efns.num_threads == (2 if kernels.available() else opts.efns.num_threads)
+    assert plan.with_threads(1).options.metric_ba.num_threads == 1  # a worker's share
     fresh = MapperOptions()
     assert opts.efns.num_threads == fresh.efns.num_threads
     assert opts.metric_ba.num_threads == fresh.metric_ba.num_threads
+    assert opts.metric_ba.random_seed == fresh.metric_ba.random_seed
     kernels.set_num_threads(-1)

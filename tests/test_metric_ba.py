@@ -185,7 +185,7 @@ def test_metric_refinement_recovers_truth(tmp_path):
     # the left-out observations came back
     assert info["final"]["num_observations"] > 0.97 * len(oi)
     assert info["final"]["num_observations"] > info["initial"]["num_observations"]
-    assert info["rounds"][0]["ba"]["final_cost"] < info["rounds"][0]["ba"]["initial_cost"]
+    assert info["rounds"][0]["ba"].final_cost < info["rounds"][0]["ba"].initial_cost
     out = tmp_path / "model"
     out.mkdir()
     rec.write(str(out))

@@ -228,11 +228,11 @@ def test_partitioned_component_is_one_verified_model(partitioned_run):
     merged_tol = ClusterMergeOptions().function_tolerance
     cluster_tol = MapperOptions().metric_ba.function_tolerance
     assert merged_tol != cluster_tol
-    assert m.metric.rounds and all(r["ba"]["function_tolerance"] == merged_tol
+    assert m.metric.rounds and all(r["ba"].function_tolerance == merged_tol
                                    for r in m.metric.rounds)
-    assert all(r["ba"]["function_tolerance"] == cluster_tol
+    assert all(r["ba"].function_tolerance == cluster_tol
                for c in m.clusters for r in c.metric.rounds)
-    assert m.final_ba["function_tolerance"] == ClusterMergeOptions().final_function_tolerance
+    assert m.final_ba.function_tolerance == ClusterMergeOptions().final_function_tolerance
     assert ClusterMergeOptions().final_function_tolerance < merged_tol
     # The first cluster tested the principal points; the workers' clusters, started before
     # that test was done, waited for its decision instead of testing themselves.
@@ -319,19 +319,20 @@ def test_clusters_are_the_same_from_run_to_run(partitioned_run, monkeypatch):
     import tempfile
     from pathlib import Path
 
-    from gpsfm_colmap.controllers import mapper
+    from gpsfm_colmap.controllers import partitioned
     from gpsfm_colmap.controllers.demo import make_demo_database
     from gpsfm_colmap.controllers.mapper import MapperOptions, run_mapper
 
     threads_here = []
-    inner = mapper.reconstruct_cluster
+    inner = partitioned.reconstruct_cluster
 
-    def recording(k, image_ids, n, data, tracks, graph, F, options, *args):
-        threads_here.append((options.num_threads, options.metric_ba.num_threads,
-                             options.view_graph_cleaning.num_threads))
-        return inner(k, image_ids, n, data, tracks, graph, F, options, *args)
+    def recording(k, image_ids, n, inputs, graph, plan, *args, **kwargs):
+        o = plan.options
+        threads_here.append((o.num_threads, o.metric_ba.num_threads,
+                             o.view_graph_cleaning.num_threads))
+        return inner(k, image_ids, n, inputs, graph, plan, *args, **kwargs)
 
-    monkeypatch.setattr(mapper, "reconstruct_cluster", recording)
+    monkeypatch.setattr(partitioned, "reconstruct_cluster", recording)
     result, _ = partitioned_run
     with tempfile.TemporaryDirectory() as d:
         make_demo_database(Path(d) / "database.db", num_images=24, seed=0)
@@ -350,13 +351,23 @@ def test_clusters_are_the_same_from_run_to_run(partitioned_run, monkeypatch):
             assert np.array_equal(pa.translation, pb.translation)
 
 
+def _empty_job(n_clusters: int):
+    """A job without data: each of its clusters fails at once, without an error (a cluster
+    that gives no model), so that only the pool's own behaviour is tested."""
+    from gpsfm_colmap.controllers.cluster_pool import ClusterJob
+    from gpsfm_colmap.controllers.finish import ComponentInputs
+    from gpsfm_colmap.controllers.mapper import MapperOptions
+
+    return ClusterJob(ComponentInputs(None, None, {}, frozenset(), None), None, MapperOptions(),
+                      n_clusters)
+
+
 def test_pool_survives_a_dead_worker():
     """A worker that dies costs its cluster only; the others run on the remaining worker."""
     from gpsfm_colmap.controllers.cluster_pool import ClusterJob, ClusterPool, ClusterTask
-    from gpsfm_colmap.controllers.mapper import MapperOptions
 
-    job = ClusterJob(None, None, None, {}, None, frozenset(), 4)
-    tasks = [ClusterTask(k, np.arange(3), MapperOptions()) for k in range(1, 4)]
+    job = _empty_job(4)
+    tasks = [ClusterTask(k, np.arange(3)) for k in range(1, 4)]
     with ClusterPool(2, job) as pool:
         pool.procs[0].kill()
         pool.procs[0].wait()
@@ -374,17 +385,16 @@ def test_pool_skips_a_decision_its_task_did_not_ask_for():
     the cluster fails at once) skips the ``pp`` line and takes its next task.  (That a waiting
     cluster gets the decision: test_partitioned_component_is_one_verified_model.)"""
     from gpsfm_colmap.controllers.cluster_pool import ClusterJob, ClusterPool, ClusterTask
-    from gpsfm_colmap.controllers.mapper import MapperOptions
 
-    job = ClusterJob(None, None, None, {}, None, frozenset(), 5)
+    job = _empty_job(5)
     with ClusterPool(2, job) as pool:
-        left = pool.start([ClusterTask(k, np.arange(3), MapperOptions(),
-                                       await_principal_points=True) for k in (1, 2, 3)])
+        left = pool.start([ClusterTask(k, np.arange(3), await_principal_points=True)
+                           for k in (1, 2, 3)])
         assert [t.k for t in left] == [3]  # one task a worker
         with pytest.raises(RuntimeError, match="decide"):
             pool.run([])
-        pool.decide({"free": False})
-        out = pool.run(left + [ClusterTask(4, np.arange(3), MapperOptions())], timeout_s=60)
+        pool.decide(None)  # (no test: each cluster would test its own)
+        out = pool.run(left + [ClusterTask(4, np.arange(3))], timeout_s=60)
         assert all(p.poll() is None for p in pool.procs)  # no worker choked on the line
     assert sorted(out) == [1, 2, 3, 4]
     assert all(o.model is None and not o.error for o in out.values())
@@ -396,10 +406,9 @@ def test_pool_gives_up_a_cluster_whose_worker_hangs():
     import signal
 
     from gpsfm_colmap.controllers.cluster_pool import ClusterJob, ClusterPool, ClusterTask
-    from gpsfm_colmap.controllers.mapper import MapperOptions
 
-    job = ClusterJob(None, None, None, {}, None, frozenset(), 4)
-    tasks = [ClusterTask(k, np.arange(3), MapperOptions()) for k in range(1, 4)]
+    job = _empty_job(4)
+    tasks = [ClusterTask(k, np.arange(3)) for k in range(1, 4)]
     with ClusterPool(2, job) as pool:
         pool.procs[0].send_signal(signal.SIGSTOP)
         out = pool.run(tasks, timeout_s=20.0)
@@ -416,32 +425,37 @@ def test_a_freeing_decision_reaches_later_clusters_from_their_upgrade_choice(tmp
     centres): every later cluster has them freed from its upgrade choice on (the first tests
     after its choice), refines them freed, and does not test them itself.  (Deciding after the
     choice instead, as the first cluster does, moved the camera centres of four partitioned
-    Strecha runs by +1.6 to +3.4 %: docs/scale.md, session 14.)"""
-    from gpsfm_colmap.controllers import mapper
+    Strecha runs by +1.6 to +3.4 %: docs/performance.md, "The rules behind the defaults".)"""
+    import dataclasses
+
+    from gpsfm_colmap.controllers import component, finish
     from gpsfm_colmap.controllers.demo import make_demo_database
     from gpsfm_colmap.controllers.mapper import MapperOptions, run_mapper
+    from gpsfm_colmap.processors import principal_points
 
     tests, in_choice, in_refinement = [], [], []
-    real_check, real_choose = mapper.check_principal_points, mapper.choose_upgrade
-    real_refine = mapper.metric_refinement_stage
+    real_check, real_choose = principal_points.check_principal_points, component.choose_upgrade
+    real_refine = finish.refine_metric
 
     def freeing(rec, cams, o):
-        info = real_check(rec, cams, o)
-        tests.append(info)
-        return dict(info, free=True)
+        checked = real_check(rec, cams, o)
+        tests.append(checked)
+        test, tested = checked
+        return dataclasses.replace(test, free=True), tested
 
     def choose(problem, proj, sc, data, options):
         in_choice.append(options.metric_ba.refine_principal_point)
         return real_choose(problem, proj, sc, data, options)
 
-    def refine(problem, proj, choice, data, options, *args, **kwargs):
-        in_refinement.append((options.metric_ba.refine_principal_point,
-                              options.metric_ba.principal_point_camera_ids))
-        return real_refine(problem, proj, choice, data, options, *args, **kwargs)
+    def refine(problem, registered, K, R, t, camera_params, data, options, *args, **kwargs):
+        in_refinement.append((options.ba.refine_principal_point,
+                              options.ba.principal_point_camera_ids))
+        return real_refine(problem, registered, K, R, t, camera_params, data, options, *args,
+                           **kwargs)
 
-    monkeypatch.setattr(mapper, "check_principal_points", freeing)
-    monkeypatch.setattr(mapper, "choose_upgrade", choose)
-    monkeypatch.setattr(mapper, "metric_refinement_stage", refine)
+    monkeypatch.setattr(principal_points, "check_principal_points", freeing)
+    monkeypatch.setattr(component, "choose_upgrade", choose)
+    monkeypatch.setattr(finish, "refine_metric", refine)
     make_demo_database(tmp_path / "database.db", num_images=24, seed=0)
     options = MapperOptions(cluster_workers=1, partition=PartitionOptions(
         leaf_max_num_images=8, image_overlap=6))

@@ -33,8 +33,8 @@ def test_an_off_centre_principal_point_is_found(tmp_path):
     db = tmp_path / "db.db"
     truth = make_demo_database(db, num_images=8, seed=0, principal_point_offset=(20, -15))
     m = _run(db)
-    assert m.principal_points is not None and m.principal_points["free"]
-    assert m.principal_points["statistic"] > 3 * m.principal_points["threshold"]
+    assert m.principal_points is not None and m.principal_points.free
+    assert m.principal_points.statistic > 3 * m.principal_points.threshold
     assert np.linalg.norm(_pp(m.reconstruction) - [532, 369]) < 3.0
     rot = compare_to_ground_truth(m.reconstruction, truth)["rot_median_deg"]
     fixed = _run(db, principal_point_min_images=0)
@@ -50,8 +50,8 @@ def test_a_centred_principal_point_stays_where_it_is(tmp_path, seed):
     db = tmp_path / "db.db"
     make_demo_database(db, num_images=8, seed=seed)
     m = _run(db)
-    assert m.principal_points is not None and not m.principal_points["free"]
-    assert m.principal_points["statistic"] < m.principal_points["threshold"]
+    assert m.principal_points is not None and not m.principal_points.free
+    assert m.principal_points.statistic < m.principal_points.threshold
     np.testing.assert_array_equal(_pp(m.reconstruction), [512, 384])
 
 
@@ -82,7 +82,7 @@ def test_herz_jesus_principal_point_near_the_ground_truth():
     db = shared_path("strecha", "Herz-Jesus-P8", "database.db")
     gt = pycolmap.Reconstruction(str(db.parent / "gt"))
     m = _run(db)
-    assert m.principal_points is not None and m.principal_points["free"]
+    assert m.principal_points is not None and m.principal_points.free
     (g,) = {(c.principal_point_x, c.principal_point_y) for c in gt.cameras.values()}
     # the ground truth's lies 23 px from the centre (1536, 1024)
     assert np.linalg.norm(_pp(m.reconstruction) - g) < 6.0
@@ -183,8 +183,8 @@ def test_the_fixed_bundle_adjustment_starts_from_the_free_optimum(tmp_path, monk
     cam_ids = list(rec.cameras)
     centre = {c: _pp_of(rec, c) for c in cam_ids}
     calls = _recording(monkeypatch)
-    res = metric_ba.check_principal_points(rec, cam_ids, metric_ba.MetricBAOptions())
-    assert len(calls) == 2 and res["converged"]
+    res, after = metric_ba.check_principal_points(rec, cam_ids, metric_ba.MetricBAOptions())
+    assert len(calls) == 2 and res.converged
     free, fixed = calls
     assert free["options"].refine_principal_point and not fixed["options"].refine_principal_point
     assert any(np.linalg.norm(free["end"]["pp"][c] - centre[c]) > 1e-3 for c in cam_ids)
@@ -193,14 +193,14 @@ def test_the_fixed_bundle_adjustment_starts_from_the_free_optimum(tmp_path, monk
     for c in cam_ids:
         np.testing.assert_array_equal(fixed["start"]["pp"][c], centre[c])
         np.testing.assert_array_equal(fixed["end"]["pp"][c], centre[c])
-    assert res["final_cost"] == free["out"]["final_cost"]
-    assert res["initial_cost"] == fixed["out"]["final_cost"]
+    assert res.final_cost == free["out"].final_cost
+    assert res.initial_cost == fixed["out"].final_cost
     for c in cam_ids:  # the estimate (the refinement's start when freed) is the free BA's
-        np.testing.assert_array_equal(res["principal_point"][c], free["end"]["pp"][c])
-        assert res["shift_px"][c] == pytest.approx(
+        np.testing.assert_array_equal(res.principal_point[c], free["end"]["pp"][c])
+        assert res.shift_px[c] == pytest.approx(
             np.linalg.norm(free["end"]["pp"][c] - centre[c]))
-        np.testing.assert_array_equal(_pp_of(res["reconstruction"], c), free["end"]["pp"][c])
-    assert not res["free"] and res["statistic"] < res["threshold"]
+        np.testing.assert_array_equal(_pp_of(after, c), free["end"]["pp"][c])
+    assert not res.free and res.statistic < res.threshold
 
 
 def test_no_test_without_converged_bundle_adjustments(tmp_path, monkeypatch):
@@ -214,20 +214,20 @@ def test_no_test_without_converged_bundle_adjustments(tmp_path, monkeypatch):
     make_demo_database(db, num_images=8, seed=0, principal_point_offset=(20, -15))
     rec = pycolmap.Reconstruction(_run(db, principal_point_min_images=0).reconstruction)
     cam_ids = list(rec.cameras)
-    uncapped = metric_ba.check_principal_points(rec, cam_ids, metric_ba.MetricBAOptions())
-    assert uncapped["converged"] and uncapped["free"]
+    uncapped, _ = metric_ba.check_principal_points(rec, cam_ids, metric_ba.MetricBAOptions())
+    assert uncapped.converged and uncapped.free
     calls = _recording(monkeypatch)
-    res = metric_ba.check_principal_points(
+    res, _ = metric_ba.check_principal_points(
         rec, cam_ids, metric_ba.MetricBAOptions(principal_point_test_max_iterations=1))
-    assert len(calls) == 1 and calls[0]["out"]["termination"] == "NO_CONVERGENCE"
-    assert not res["converged"] and not res["free"] and res["statistic"] == 0.0
-    assert np.isnan(res["initial_cost"])  # no fixed BA, no C0
+    assert len(calls) == 1 and calls[0]["out"].termination == "NO_CONVERGENCE"
+    assert not res.converged and not res.free and res.statistic == 0.0
+    assert np.isnan(res.initial_cost)  # no fixed BA, no C0
     monkeypatch.undo()
     # the fixed BA (from the free optimum) cut short: C0 is not an optimum either
     calls = _recording(monkeypatch, caps={1: 1})
-    res = metric_ba.check_principal_points(rec, cam_ids, metric_ba.MetricBAOptions())
-    assert len(calls) == 2 and calls[1]["out"]["termination"] == "NO_CONVERGENCE"
-    assert not res["converged"] and not res["free"] and res["statistic"] == 0.0
+    res, _ = metric_ba.check_principal_points(rec, cam_ids, metric_ba.MetricBAOptions())
+    assert len(calls) == 2 and calls[1]["out"].termination == "NO_CONVERGENCE"
+    assert not res.converged and not res.free and res.statistic == 0.0
 
 
 def test_the_test_needs_an_iteration():

@@ -53,7 +53,7 @@ def _perturb(P, X, scale, seed=1):
 def _cost(P, X, view, track, xy, loss="huber", delta=0.1):
     uvw = np.einsum("kij,kj->ki", P[view], X[track])
     r = uvw[:, :2] / uvw[:, 2:] - xy
-    rho, _ = pba._huber(np.sum(r * r, axis=1), delta, loss)
+    rho, _ = pba.robust_loss(np.sum(r * r, axis=1), delta, loss)
     return 0.5 * rho.sum()
 
 
@@ -158,7 +158,7 @@ def test_cauchy_ignores_gross_outliers_better_than_huber():
         errs[loss] = np.sqrt(np.mean(err[~out] ** 2))
     assert errs["cauchy"] < 1.3 * sigma
     assert errs["cauchy"] <= errs["huber"]
-    rho, drho = pba._huber(np.array([0.0, 1.0, 100.0]), 1.0, "cauchy")
+    rho, drho = pba.robust_loss(np.array([0.0, 1.0, 100.0]), 1.0, "cauchy")
     np.testing.assert_allclose(rho, np.log1p([0.0, 1.0, 100.0]))
     np.testing.assert_allclose(drho, 1 / (1 + np.array([0.0, 1.0, 100.0])))
 
@@ -178,7 +178,7 @@ def test_per_image_huber_delta():
     _, _, info_d = projective_bundle_adjustment(
         P0, X0, view, track, xy, ProjectiveBAOptions(huber_delta=d, retriangulate=False))
     s = np.sum(info_d.residuals**2, axis=1)
-    rho, _ = pba._huber(s, d[view], "huber")
+    rho, _ = pba.robust_loss(s, d[view], "huber")
     assert info_d.final_cost == pytest.approx(0.5 * rho.sum(), rel=1e-9)
     assert info_d.final_cost < info_s.final_cost
 
@@ -355,7 +355,7 @@ def test_tangent_bases_orthonormal_complements():
     p[:2] = 0.0
     p[0, 0], p[1, 0] = 1.0, -1.0  # the Householder sign switch
     p /= np.linalg.norm(p, axis=1, keepdims=True)
-    B = pba._tangent_bases(p)
+    B = pba.tangent_bases(p)
     assert B.shape == (50, 12, 11)
     assert np.abs(np.einsum("kia,ki->ka", B, p)).max() < 1e-14
     np.testing.assert_allclose(np.einsum("kia,kib->kab", B, B),
@@ -460,13 +460,16 @@ def test_a_first_compile_is_announced(tmp_path, monkeypatch, caplog):
 
     monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path))
     with caplog.at_level(logging.INFO, logger="gpsfm_colmap"):
-        kernels._announce_compile("_compile_no_such_kernel", "a kernel")
+        kernels._announce_compile(["no_such.kernel"], "a kernel")
     assert "compiling a kernel with numba" in caplog.text
     caplog.clear()
-    (tmp_path / "kernels._compile_no_such_kernel.locals.f-1.py311.nbi").write_bytes(b"")
+    (tmp_path / "no_such.kernel-1.py311.nbi").write_bytes(b"")
     with caplog.at_level(logging.INFO, logger="gpsfm_colmap"):
-        kernels._announce_compile("_compile_no_such_kernel", "a kernel")
+        kernels._announce_compile(["no_such.kernel"], "a kernel")
     assert "compiling" not in caplog.text
+    with caplog.at_level(logging.INFO, logger="gpsfm_colmap"):   # one of two not cached
+        kernels._announce_compile(["no_such.kernel", "no_such.other"], "a kernel")
+    assert "compiling a kernel with numba" in caplog.text
 
 
 @pytest.mark.parametrize("first", ["gpsfm_colmap", "pycolmap"])
@@ -497,7 +500,7 @@ def test_numba_is_not_used_where_pycolmap_broke_zlib(first):
 @pytest.mark.parametrize("user", [None, "ACTIVE"])
 def test_openmp_threads_wait_passively_unless_the_user_says(user):
     """numba's OpenMP threads spinning after a kernel slowed the next BLAS factorization
-    (docs/scale.md): passive waiting is set before numba loads, a user's setting is kept."""
+    (docs/performance.md): passive waiting is set before numba loads, a user's setting is kept."""
     import os
     import subprocess
     import sys

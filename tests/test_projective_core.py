@@ -1,15 +1,13 @@
 """The projective core end to end: synthetic scenes with ground truth and the shared .mat files.
 
 The two smallest Olsson files run by default; set GPSFM_OLSSON_ALL=1 to run all of them (the
-speed/accuracy table itself is ``scripts/paper_table.py``).
+speed/accuracy table itself is ``scripts/benchmarks/paper_table.py``).
 """
 
 from __future__ import annotations
 
 import csv
-import importlib.util
 import os
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -20,11 +18,11 @@ from gpsfm_colmap.controllers.projective import (
     projective_reconstruction,
 )
 from gpsfm_colmap.errors import UserError
+from gpsfm_colmap.evaluation.olsson import load_olsson
 from gpsfm_colmap.scene.nview import fundamental_from_cameras
 from conftest import shared_path
-from synthetic import ring_cameras
+from synthetic import all_observations, project, ring_cameras, uniform_points
 
-REPO = Path(__file__).resolve().parents[1]
 SMALL = ["Corridor", "House"]
 ALL = ["Corridor", "House", "Dino_319", "Dino_4983", "Gustav_Vasa", "Jonas_Ahls",
        "Drinking_Fountain", "Nijo", "Park_Gate", "De_Guerre"]
@@ -35,12 +33,11 @@ def synthetic(n=8, n_points=150, noise=0.0, seed=0, missing=0.0):
     rng = np.random.default_rng(seed)
     K = np.array([[700.0, 0, 320], [0, 700, 240], [0, 0, 1]])
     P = ring_cameras(n, rng, span=np.pi, K=K)
-    X = np.c_[rng.uniform(-1.5, 1.5, (n_points, 3)), np.ones(n_points)]
-    v, t = np.repeat(np.arange(n), n_points), np.tile(np.arange(n_points), n)
+    X = uniform_points(rng, n_points, half_width=1.5)
+    v, t = all_observations(n, n_points)
     keep = rng.random(len(v)) >= missing
     v, t = v[keep], t[keep]
-    proj = np.einsum("kij,kj->ki", P[v], X[t])
-    xy = proj[:, :2] / proj[:, 2:] + noise * rng.standard_normal((len(v), 2))
+    xy = project(P, X, v, t) + noise * rng.standard_normal((len(v), 2))
     F, w = {}, {}
     for i in range(n):
         for j in range(i + 1, n):
@@ -130,21 +127,13 @@ def test_normalization_zero_mean_unit_variance():
     assert np.allclose(p.var(0), 1.0)
 
 
-def _paper_table():
-    spec = importlib.util.spec_from_file_location("paper_table", REPO / "scripts" /
-                                                  "paper_table.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 @pytest.mark.parametrize("name", ALL)
 def test_olsson_files_run(name):
     if name not in SMALL and not os.environ.get("GPSFM_OLSSON_ALL"):
-        pytest.skip("large Olsson file: set GPSFM_OLSSON_ALL=1 (scripts/paper_table.py runs all)")
+        pytest.skip("large Olsson file: set GPSFM_OLSSON_ALL=1 (scripts/benchmarks/paper_table.py "
+                    "runs all)")
     path = shared_path("olsson", f"{name}.mat")
-    pt = _paper_table()
-    d = pt.load_olsson(path)
+    d = load_olsson(path)
     res = projective_reconstruction(d["F_hat"], d["weights"], d["obs_view"], d["obs_track"],
                                     d["obs_xy"], d["n_views"])
     assert res.registered.all() and not res.unplaced

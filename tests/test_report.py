@@ -16,13 +16,11 @@ pycolmap = pytest.importorskip("pycolmap")
 
 from gpsfm_colmap import report  # noqa: E402
 from gpsfm_colmap.controllers.demo import make_demo_database  # noqa: E402
-from gpsfm_colmap.controllers.mapper import (  # noqa: E402
-    MapperOptions,
-    UpgradeCandidate,
-    VerificationStage,
-    run_mapper,
-)
+from gpsfm_colmap.controllers.mapper import MapperOptions, run_mapper  # noqa: E402
+from gpsfm_colmap.controllers.results import EFNSSummary  # noqa: E402
 from gpsfm_colmap.errors import UserError  # noqa: E402
+from gpsfm_colmap.processors.model_repair import VerificationStage  # noqa: E402
+from gpsfm_colmap.processors.upgrade_choice import UpgradeCandidate  # noqa: E402
 from gpsfm_colmap.processors.verification import verify_model  # noqa: E402
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
@@ -94,8 +92,11 @@ def _twist(rec) -> tuple[int, int]:
 
 
 def _only(monkeypatch, *keys: str) -> None:
-    """Draw only these figures (the others take seconds and the test does not look at them)."""
-    monkeypatch.setattr(report, "FIGURES", [f for f in report.FIGURES if f[0] in keys])
+    """Draw only these figures (the others take seconds and the test does not look at them).
+
+    Patched where write_report looks them up: ``report.figures.FIGURES``."""
+    monkeypatch.setattr(report.figures, "FIGURES",
+                        [f for f in report.figures.FIGURES if f[0] in keys])
 
 
 def _referenced_images(html_path: Path) -> list[Path]:
@@ -280,7 +281,7 @@ def test_metric_reprojection_errors_match_pycolmap(tmp_path):
 def test_earlier_report_is_replaced_but_other_files_are_refused(result, tmp_path, monkeypatch):
     _only(monkeypatch, "efns")
     efns = result.efns
-    result.efns = {}
+    result.efns = EFNSSummary()  # a run without EFNS
     rep = tmp_path / "rep"
     report.write_report(result, rep)
     assert not (rep / "efns.png").exists()
@@ -307,9 +308,9 @@ def test_interrupted_report_leaves_nothing(result, tmp_path, monkeypatch):
         raise KeyboardInterrupt
 
     _only(monkeypatch, "view_graph", "top_down")  # interrupted after one figure is written
-    figures = list(report.FIGURES)
+    figures = list(report.figures.FIGURES)
     figures[-1] = ("top_down", "t", "top_down.png", interrupted)
-    monkeypatch.setattr(report, "FIGURES", figures)
+    monkeypatch.setattr(report.figures, "FIGURES", figures)
     with pytest.raises(KeyboardInterrupt):
         report.write_report(result, tmp_path / "rep")
     assert list(tmp_path.iterdir()) == []
@@ -321,9 +322,9 @@ def test_a_broken_figure_does_not_lose_the_report(result, tmp_path, monkeypatch)
         raise ValueError("boom")
 
     _only(monkeypatch, "admm", "efns")
-    figures = list(report.FIGURES)
+    figures = list(report.figures.FIGURES)
     figures[0] = ("admm", "ADMM", "admm_convergence.png", broken)
-    monkeypatch.setattr(report, "FIGURES", figures)
+    monkeypatch.setattr(report.figures, "FIGURES", figures)
     out = report.write_report(result, tmp_path / "rep")
     assert "admm_convergence.png" not in [p.name for p in _referenced_images(out)]
     assert not (out.parent / "admm_convergence.png").exists()
@@ -354,3 +355,17 @@ def test_mapper_cli_writes_the_report(tmp_path):
     for p in imgs:
         assert p.read_bytes()[:8] == PNG_SIGNATURE, p
     assert "Verification: <b>verified</b>" in html_path.read_text(encoding="utf-8")
+
+
+def test_the_package_exports_what_callers_use():
+    """report/ is figures, HTML and the run summary; the package keeps the names callers import,
+    and FIGURES is the list write_report draws (looked up in report.figures)."""
+    for name in ("log_summary", "write_report", "require_matplotlib", "prepare_report_path",
+                 "images_not_placed", "metric_reprojection_errors", "model_statistics",
+                 "projective_parts", "cluster_worker_notes", "FigureSkipped", "REPORT_NAME"):
+        assert hasattr(report, name), name
+    assert report.FIGURES is report.figures.FIGURES
+    assert [f[0] for f in report.FIGURES] == ["admm", "view_graph", "reprojection", "top_down",
+                                              "efns", "verification"]
+    assert report.write_report.__module__ == "gpsfm_colmap.report.html"
+    assert report.log_summary.__module__ == "gpsfm_colmap.report.summary"

@@ -11,12 +11,12 @@ from gpsfm_colmap.controllers.projective import (
     projective_reconstruction,
 )
 from gpsfm_colmap.estimators.resection import dlt_camera, projective_resection
-from synthetic import look_at
+from synthetic import all_observations, look_at, project, uniform_points
 
 
 def _scene(rng, n_points=300, noise=0.0):
     P = rng.standard_normal((3, 4))
-    X = np.c_[rng.uniform(-1, 1, (n_points, 3)), np.ones(n_points)]
+    X = uniform_points(rng, n_points)
     X[:, 2] += 4.0
     P[:, :3] = np.eye(3) + 0.1 * rng.standard_normal((3, 3))
     p = X @ P.T
@@ -57,7 +57,7 @@ def test_resection_refuses_unrelated_points():
 
 def _views(rng, n=8, n_points=200):
     """Cameras around points (normalised frame), every point in every view."""
-    X = np.c_[rng.uniform(-1, 1, (n_points, 3)), np.ones(n_points)]
+    X = uniform_points(rng, n_points)
     P = []
     for k in range(n):
         a = 2 * np.pi * k / n
@@ -66,11 +66,10 @@ def _views(rng, n=8, n_points=200):
         Pk = np.c_[R, -R @ C]
         P.append(Pk / np.linalg.norm(Pk))
     P = np.array(P)
-    v = np.repeat(np.arange(n), n_points)
-    t = np.tile(np.arange(n_points), n)
-    p = np.einsum("kij,kj->ki", P[v], X[t])
-    assert (p[:, 2] > 0).all()
-    return P, X, v, t, p[:, :2] / p[:, 2:]
+    v, t = all_observations(n, n_points)
+    xy, w = project(P, X, v, t, return_w=True)
+    assert (w > 0).all()
+    return P, X, v, t, xy
 
 
 def _resid(P, X, v, t, xy):

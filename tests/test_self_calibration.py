@@ -373,3 +373,17 @@ def test_batched_jacobian_is_scipys_forward_difference(per_image, monkeypatch):
     # (a single-image camera's focal is its image's, not a parameter: 8 either way)
     assert calls and calls[0].n_params == 8
     assert (calls[0].single_image >= 0).sum() == (n - 1 if per_image else 0)
+
+
+# ---------------------------------------------------------------------------------------------
+# the log line
+
+
+def test_self_calibration_log_names_every_camera():
+    from gpsfm_colmap.estimators.self_calibration import _focal_text, _start_text
+
+    assert _focal_text(np.array([1280.84])) == "focal length 1280.8 px (one camera)"
+    text = _focal_text(np.array([1000.0, 1100.0, np.nan, 1200.0]))
+    assert text == "focal length per camera (3 cameras): 1000.0, 1100.0, 1200.0 px"
+    assert "10 cameras" in _focal_text(np.linspace(800, 1900, 10))
+    assert _start_text("focal_grid:1339px") == "a focal-length guess of 1339 px"

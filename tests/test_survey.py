@@ -1,17 +1,14 @@
-"""The synthetic aerial survey generator (scripts/survey.py) writes a database a matcher would."""
+"""The synthetic aerial survey generator (gpsfm_colmap.evaluation.survey) writes a database a
+matcher would."""
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO / "scripts"))
-
-from survey import SurveyConfig, make_survey, simulate  # noqa: E402
+from gpsfm_colmap.evaluation.survey import SurveyConfig, make_survey, simulate
 
 
 @pytest.mark.parametrize("strip", [False, True])

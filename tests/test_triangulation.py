@@ -10,23 +10,15 @@ from gpsfm_colmap.estimators.triangulation import (
     segment_sum,
     triangulate_tracks,
 )
-from synthetic import normal_height, random_unit_intrinsics, ring_cameras
+from synthetic import normal_height, random_unit_intrinsics, ring_scene
 
 
 def _scene(n=8, m=300, seed=0, vis=0.6, at_infinity=0):
-    rng = np.random.default_rng(seed)
-    P = ring_cameras(n, rng, span=np.pi, K=random_unit_intrinsics(skew=0.01),
-                     height=normal_height)
-    X = np.hstack([rng.normal(size=(m, 3)), np.ones((m, 1))])
-    if at_infinity:
-        # directions the cameras (on a half circle around +y) all see in front of them
-        d = rng.normal(size=(at_infinity, 3)) * 0.2 + np.array([0.0, -1.0, 0.0])
-        X[:at_infinity] = np.hstack([d, np.zeros((at_infinity, 1))])
-    V = rng.random((n, m)) < vis
-    V[:2, V.sum(0) < 2] = True
-    view, track = np.nonzero(V)
-    uvw = np.einsum("kij,kj->ki", P[view], X[track])
-    return P, X, view, track, uvw[:, :2] / uvw[:, 2:]
+    """P, X, view, track, xy: cameras on a half circle, points seen by at least 2 of them;
+    the points at infinity are directions the cameras all see in front of them."""
+    return ring_scene(n, m, np.random.default_rng(seed), span=np.pi,
+                      K=random_unit_intrinsics(skew=0.01), height=normal_height, visibility=vis,
+                      min_views=2, at_infinity=at_infinity, infinity_direction=(0.0, -1.0, 0.0))
 
 
 def _same_point(A: np.ndarray, B: np.ndarray) -> np.ndarray:

@@ -136,12 +136,10 @@ def test_unreachable_and_disconnected_views_are_reported():
 def observations(P: np.ndarray, n_points: int, seed: int, noise_px: float = 0.0):
     """Every point seen by every camera: obs_view, obs_track, obs_xy (pixels)."""
     rng = np.random.default_rng(seed)
-    X = np.c_[rng.uniform(-2, 2, (n_points, 3)), np.ones(n_points)]
-    x = np.einsum("vij,tj->vti", P, X)
-    xy = x[..., :2] / x[..., 2:3] + noise_px * rng.standard_normal((len(P), n_points, 2))
-    ov = np.repeat(np.arange(len(P)), n_points)
-    ot = np.tile(np.arange(n_points), len(P))
-    return ov, ot, xy.reshape(-1, 2)
+    X = synthetic.uniform_points(rng, n_points, half_width=2.0)
+    ov, ot = synthetic.all_observations(len(P), n_points)
+    noise = noise_px * rng.standard_normal((len(P), n_points, 2))
+    return ov, ot, synthetic.project(P, X, ov, ot) + noise.reshape(-1, 2)
 
 
 def test_triplet_track_observations():

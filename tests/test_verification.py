@@ -11,11 +11,12 @@ import pycolmap
 import pytest
 
 from gpsfm_colmap.controllers.demo import make_demo_database
-from gpsfm_colmap.controllers.mapper import MapperOptions, reconstruct, verify_and_repair
+from gpsfm_colmap.controllers.mapper import MapperOptions, reconstruct
 from gpsfm_colmap.errors import UnverifiedModelError
 from gpsfm_colmap.estimators.metric_ba import MetricBAOptions
 from gpsfm_colmap.evaluation import compare_to_ground_truth
 from gpsfm_colmap.io.database import read_database, write_sanitized_copy
+from gpsfm_colmap.processors.model_repair import verify_and_repair
 from gpsfm_colmap.processors.verification import VerificationOptions, verified_images, verify_model
 from conftest import sha256
 
@@ -147,7 +148,8 @@ def test_misplaced_image_is_placed_again(scene, tmp_path):
     assert compare_to_ground_truth(rec, truth)["rot_max_deg"] > 20
     copy = write_sanitized_copy(data, tmp_path / "database.db")
     stage = verify_and_repair(rec, data.pairs, data, np.array(sorted(data.images)), copy,
-                              MetricBAOptions(), MapperOptions())
+                              MetricBAOptions(), MapperOptions().verification,
+                              MapperOptions().register_min_inliers)
     assert not stage.first.passed and stage.first.failed_image_ids == [bad]
     assert stage.replaced_image_ids == [bad]
     assert stage.passed
@@ -263,7 +265,8 @@ def test_misfit_image_is_placed_again(scene, tmp_path):
     _rolled(rec, bad, 2.0)
     copy = write_sanitized_copy(data, tmp_path / "database.db")
     stage = verify_and_repair(rec, data.pairs, data, np.array(sorted(data.images)), copy,
-                              MetricBAOptions(), MapperOptions())
+                              MetricBAOptions(), MapperOptions().verification,
+                              MapperOptions().register_min_inliers)
     assert stage.first.misfit_image_ids == [bad] and not stage.first.failed_image_ids
     # (its neighbours in strong pairs it bends are suspects too, and placed again with it)
     assert bad in stage.replaced_image_ids

@@ -12,10 +12,11 @@ an ``if __name__ == "__main__"`` guard would run its mapping twice).
 Protocol: the parent pickles the job (database data, tracks, view graph, F's, the options, the
 private database copy's path) once; each worker loads it, then reads task lines ``k TASK`` from
 stdin (``TASK``: a pickle of the cluster's image ids and decision), reconstructs cluster ``k``
-with the mapper's own ``reconstruct_cluster`` (controllers.cluster_worker), writes ``OUT/k.pkl`` (the ModelResult without its
-pycolmap objects, which do not pickle) and ``OUT/k/`` (its reconstruction, COLMAP binary) and
-answers ``k ok`` (or ``k error ...``) on stdout.  A worker that dies costs its cluster only:
-its images are left to the merge's absolute-pose registration, like a cluster that failed.
+with the mapper's own ``reconstruct_cluster`` (controllers.cluster_worker), writes
+``OUT/k.pkl`` (the ModelResult without its pycolmap objects, which do not pickle) and ``OUT/k/``
+(its reconstruction, COLMAP binary) and answers ``k ok`` (or ``k error ...``) on stdout.  A
+worker that dies costs its cluster only: its images are left to the merge's absolute-pose
+registration, like a cluster that failed.
 
 The tasks handed out while the parent still reconstructs the first cluster (``start``) wait,
 after their projective reconstruction and self-calibration, for its principal-point decision:
@@ -30,11 +31,9 @@ A task's time limit counts from its hand-over, or for a waiting one from the dec
 from __future__ import annotations
 
 import dataclasses
-import logging
 import os
 import pickle
 import re
-import signal
 import site
 import subprocess
 import sys

@@ -11,7 +11,8 @@ Reads top to bottom:
 6. denormalise: P_i ← N_i⁻¹ P_i, residuals to pixels.
 
 Everything between 1 and 6 runs in normalised coordinates.  The mapper calls
-:func:`projective_reconstruction`; ``scripts/paper_table.py`` feeds it the paper's own inputs.
+:func:`projective_reconstruction`; ``scripts/benchmarks/paper_table.py`` feeds it the paper's
+own inputs.
 """
 
 from __future__ import annotations

@@ -27,6 +27,8 @@ from ..scene.camera import mean_focal_length
 
 @dataclass
 class ClusterMergeOptions:
+    """When a cluster's model joins the merged one, and how the merged model is refined."""
+
     #: Shared registered images a cluster needs with the merged ones to be aligned.
     min_shared_images: int = 4
     #: pycolmap's alignment: fraction of the shared observations that must be inliers, and
@@ -46,15 +48,11 @@ class ClusterMergeOptions:
     #: Ceres' relative function tolerance of the merged model's metric BA (its Cauchy loss at
     #: 1 px, as the clusters').  With 1 px keypoint noise most inliers lie where the loss
     #: curves down: Ceres' corrected steps predict half the decrease they give (trust-region
-    #: ratio 1.7–2.3 on every step) and the BA converges linearly, its last ~2/3 of the
-    #: iterations changing the cost by less than 1e-4 each (21 of 31 at 198 images, seed 0).
-    #: Measured 2026-12-21 (session 13), the merged + final BA from the same captured input, 1e-6
-    #: against 1e-4: rotation / position medians 0.02812° / 38.1 mm → 0.02731 / 36.9, 0.02956 /
-    #: 42.0 → 0.02962 / 42.7, 0.02626 / 38.9 → 0.02703 / 39.8 (198 images, seeds 0-2), 0.02763
-    #: / 44.4 → 0.02709 / 42.6 (495), 0.02571 / 44.2 → 0.02588 / 45.1 (1008); time 26.6 → 15.6 s
-    #: at 495, 60.7 → 32.3 s at 1008.  1e-3 was worse (seed 0: 0.03000°; the session before:
-    #: 0.0343° on seed 2), and so was the loss at 2 px (faster at 1e-6, but 0.02688° / 46.5 mm at
-    #: 1008: it keeps the seams' outliers below the 4 px filter).  docs/scale.md has the table.
+    #: ratio 1.7–2.3 on every step), so the BA converges linearly and its last ~2/3 of the
+    #: iterations change the cost by less than 1e-4 each.  1e-4 instead of 1e-6 moves the
+    #: surveys' medians by less than rounding does and halves the time (60.7 → 32.3 s at 1008
+    #: images); 1e-3 is less accurate.  (A 2 px loss converges as fast but keeps the seams'
+    #: outliers below the 4 px filter: +5 % position error at 1008 images; docs/performance.md.)
     function_tolerance: float = 1e-4
     #: The merged model's final plain BA (after the verification) to this tolerance: at 1e-4 it
     #: stopped one iteration early at 1008 images (2 instead of 3), at 0.02728° / 49.5 mm

@@ -111,10 +111,9 @@ class MetricBAOptions:
     #: After the last round's filter, one more BA with this loss (e.g. "trivial": plain
     #: least squares, as COLMAP's global BA), then the filter once more; None (this class's
     #: default; the mapper sets "trivial") or the same as ``loss`` skips it
-    #: (:func:`final_bundle_adjustment`; the mapper runs it once, after the verification:
-    #: see MapperOptions.metric_ba for the figures).
-    #: Measured 2026-12-15, before the principal points were freed: "trivial" made the
-    #: Strecha scenes worse by 1-3 % (fountain-P11 rotation median 0.236° → 0.239°).
+    #: (:func:`final_bundle_adjustment`).  The mapper runs it once, after the verification
+    #: (MapperOptions.metric_ba says why), not after each refinement: there, with the
+    #: principal points fixed, it made the Strecha scenes 1-3 % worse.
     final_loss: str | None = None
     #: Observations with a larger reprojection error (px) are removed after each BA.
     filter_max_reproj_error: float = 4.0

@@ -12,7 +12,6 @@ from typing import Any
 import numpy as np
 
 from ..io.database import DatabaseData
-from ..log import logger
 from ..scene.component import ComponentProblem
 from .metric_ba import BAReport, MetricBAOptions, build_reconstruction, metric_refinement
 from .registration import register_missing_images, relocalize_weak_images

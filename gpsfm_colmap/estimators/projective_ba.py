@@ -101,7 +101,7 @@ class ProjectiveBAOptions:
     retriangulate: bool = True
     refine_iterations: int = 5
     #: The paper's 1e-4 (the paper table runs it); the mapper's Cauchy BA stops at 1e-3
-    #: (MapperOptions.projective, docs/scale.md).
+    #: (MapperOptions.projective, docs/performance.md).
     function_tolerance: float = 1e-4
     gradient_tolerance: float = 1e-10
     parameter_tolerance: float = 1e-8
@@ -162,7 +162,7 @@ class ProjectiveBAInfo:
 # ----------------------------------------------------------------------------------------------
 
 
-def _tangent_bases(p: np.ndarray) -> np.ndarray:
+def tangent_bases(p: np.ndarray) -> np.ndarray:
     """Orthonormal bases of the complements of unit vectors ``p`` (k, d) → (k, d, d-1).
 
     Householder reflection H = I − 2vvᵀ/vᵀv with v = p + sign(p₀)e₀ maps p to ∓e₀, so columns
@@ -202,7 +202,8 @@ def _inv_sym3(V: np.ndarray) -> np.ndarray:
     return out
 
 
-def _huber(s: np.ndarray, delta: float | np.ndarray, loss: str) -> tuple[np.ndarray, np.ndarray]:
+def robust_loss(s: np.ndarray, delta: float | np.ndarray, loss: str
+                ) -> tuple[np.ndarray, np.ndarray]:
     """ρ(s) and ρ'(s) of squared residual norms ``s`` (k,); ``delta`` scalar or (k,).
 
     "huber": s inside δ, 2δ√s − δ² outside; "cauchy": δ² log(1 + s/δ²) (Ceres' CauchyLoss,
@@ -254,7 +255,7 @@ class _Structure:
     pair_key_order: np.ndarray | None = None
 
 
-def _obs_delta(huber_delta: float | np.ndarray, view: np.ndarray) -> float | np.ndarray:
+def observation_delta(huber_delta: float | np.ndarray, view: np.ndarray) -> float | np.ndarray:
     """Huber δ per observation: the scalar itself, or the per-image value of each (k,)."""
     d = np.asarray(huber_delta, dtype=float)
     return float(d) if d.ndim == 0 else d[view]
@@ -328,7 +329,7 @@ def _build_structure(
         key_cam_start=np.searchsorted(key_i, np.arange(n_views + 1)),
         key_i=key_i,
         key_k=(ukey % n_views).astype(np.intp),
-        delta=_obs_delta(huber_delta, view),
+        delta=observation_delta(huber_delta, view),
         track_start=starts,
         view_order=np.argsort(view, kind="stable"),
         view_start=np.searchsorted(np.sort(view), np.arange(n_views + 1)),
@@ -357,7 +358,7 @@ def _cost(P, X, st: _Structure, opts: ProjectiveBAOptions):
     proj = _project(P, X, st.view, st.track, opts.min_depth)
     _, uvw, w, valid = proj
     r = uvw[:, :2] / w[:, None] - st.xy
-    rho, _ = _huber(np.einsum("ki,ki->k", r, r), st.delta, opts.loss)
+    rho, _ = robust_loss(np.einsum("ki,ki->k", r, r), st.delta, opts.loss)
     return 0.5 * float(rho.sum()), np.sign(w), valid, proj
 
 
@@ -445,10 +446,10 @@ def _linearize(P: np.ndarray, X: np.ndarray, st: _Structure, opts: ProjectiveBAO
     e = uvw[:, :2] / w[:, None]  # (k, 2) projections (x̂, ŷ)
     r = e - st.xy  # (k, 2)
     s = np.einsum("ki,ki->k", r, r)
-    rho, omega = _huber(s, st.delta, opts.loss)
+    rho, omega = robust_loss(s, st.delta, opts.loss)
     omega = np.where(valid, omega, 0.0)
     cost = 0.5 * float(rho.sum())
-    C = _tangent_bases(X)  # (m, 4, 3)
+    C = tangent_bases(X)  # (m, 4, 3)
     blocks = linearize_blocks(P, X, C, view, track, e, r, w, omega, st.track_start)
     if blocks is None:
         blocks = _linearize_numpy(P, X, C, st, Pg, e, r, w, omega)
@@ -673,7 +674,7 @@ def _track_costs(P, X, obs_view, obs_track, obs_xy, use, n_tracks, opts) -> np.n
     res = _residuals(P, X, obs_view, obs_track, obs_xy, opts.min_depth)
     s = np.einsum("ki,ki->k", res, res)
     ok = use & np.isfinite(s)
-    rho, _ = _huber(s[ok], _obs_delta(opts.huber_delta, obs_view[ok]), opts.loss)
+    rho, _ = robust_loss(s[ok], observation_delta(opts.huber_delta, obs_view[ok]), opts.loss)
     c = np.bincount(obs_track[ok], weights=0.5 * rho, minlength=n_tracks).astype(float)
     bad = np.bincount(obs_track[use & ~np.isfinite(s)], minlength=n_tracks) > 0
     c[bad] = np.inf

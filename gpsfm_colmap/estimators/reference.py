@@ -4,10 +4,10 @@ Tests and scripts compare the pipeline against these; nothing in ``gpsfm_colmap`
 module calls them.
 
 * Linear fundamental matrices (:func:`eight_point`, :func:`taubin_fundamental`): the classical
-  estimates EFNS improves on (tests/test_efns.py, scripts/efns_kcr.py).
+  estimates EFNS improves on (tests/test_efns.py, scripts/benchmarks/efns_kcr.py).
 * The Gold-Standard estimate of F by ``scipy.optimize.least_squares``
   (:func:`gold_standard_refine`, with :func:`cameras_from_fundamental`): an independent check of
-  EFNS's maximum-likelihood fixed point (tests/test_efns.py, scripts/efns_kcr.py).
+  EFNS's maximum-likelihood fixed point (tests/test_efns.py, scripts/benchmarks/efns_kcr.py).
 * :func:`theorem1`: Theorem 1 of GPSfM on a dense n-view matrix (tests/test_nview.py).
 * :func:`triangulate_from_database`: COLMAP's triangulator on a posed reconstruction
   (tests/test_metric_ba.py).
@@ -21,8 +21,8 @@ from dataclasses import dataclass
 import numpy as np
 import pycolmap
 
-from .efns import EFNSOptions, _ls_init, _moments, _normalisers, _rank2, _taubin_init
-from .metric_ba import MetricBAOptions, _open_triangulator
+from .efns_common import EFNSOptions, ls_init, moments, normalisers, rank2, taubin_init
+from .metric_ba import MetricBAOptions, open_triangulator
 
 __all__ = [
     "eight_point",
@@ -44,12 +44,12 @@ def _linear_fundamental(x1: np.ndarray, x2: np.ndarray, f0: float, taubin: bool)
     opts = EFNSOptions(f0=f0)
     x1 = np.asarray(x1, float)
     x2 = np.asarray(x2, float)
-    H1, H2 = _normalisers(x1, x2, opts)
+    H1, H2 = normalisers(x1, x2, opts)
     y1 = ((x1 - H1[:2, 2]) / f0)[None]
     y2 = ((x2 - H2[:2, 2]) / f0)[None]
-    M, NT = _moments(y1, y2, np.ones(y1.shape[:2]))
-    u = _taubin_init(M, NT) if taubin else _ls_init(M)
-    Fn = _rank2(u.reshape(1, 3, 3))[0]
+    M, NT = moments(y1, y2, np.ones(y1.shape[:2]))
+    u = taubin_init(M, NT) if taubin else ls_init(M)
+    Fn = rank2(u.reshape(1, 3, 3))[0]
     F = np.linalg.inv(H2).T @ Fn @ np.linalg.inv(H1)
     return F / np.linalg.norm(F)
 
@@ -215,7 +215,7 @@ def triangulate_from_database(rec: pycolmap.Reconstruction, database_path: str,
     ``ValueError`` when the database does not fit ``rec`` (names, keypoint counts).
     """
     o = options or MetricBAOptions()
-    tri = _open_triangulator(rec, database_path, o)
+    tri = open_triangulator(rec, database_path, o)
     if tri is None:
         raise ValueError("the database does not fit the reconstruction (see the log)")
     tr, topt = tri["triangulator"], tri["options"]

@@ -1,7 +1,7 @@
 """Cut a large view-graph component into overlapping clusters of images.
 
 The projective core is reliable on a few dozen images and fragile on a few hundred: on the
-synthetic aerial surveys (docs/scale.md) the 50-image survey is upgraded right in every run,
+synthetic aerial surveys (docs/performance.md) the 50-image survey is upgraded right in every run,
 the 98-image one on a knife edge (two failures in five runs), the 198-image one never — the
 frame of many nearly parallel views over nearly flat ground bends along its weak directions
 until no metric upgrade explains it.  COLMAP's hierarchical mapper meets size the same way

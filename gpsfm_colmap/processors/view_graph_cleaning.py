@@ -74,11 +74,11 @@ class ViewGraphCleaningOptions:
     max_triplets_per_pair: int = 30
     #: Single-triplet ADMM iterations (the cameras' start).
     admm_iterations: int = 30
-    #: Levenberg-Marquardt steps from there.  One step is the test as calibrated; measured
-    #: 2026-12-20, a converged fit (10 steps) bends to the wrong pairs too — castle-P30 5
-    #: suspects instead of 63 (62 wrong by the ground truth), 1 of the 3 planted wrong pairs of
-    #: the synthetic test — while one step also flags 828 of the 3059 right pairs of the
-    #: 198-image survey (10 steps: 23), down-weighted there.
+    #: Levenberg-Marquardt steps from there.  One step is the test as calibrated: a converged
+    #: fit (10 steps) bends to the wrong pairs too (castle-P30: 5 suspects instead of 63, of
+    #: which 62 are wrong by the ground truth), while one step also flags right pairs of nearly
+    #: parallel views (828 of the 3059 of the 198-image survey; 10 steps: 23), which the mapper
+    #: down-weights rather than removes.
     lm_iterations: int = 1
     #: IRLS rounds of the trust weighting (0: the plain median over the triplets).
     irls_iterations: int = 6

@@ -25,6 +25,9 @@ from .image_pair import Pair
 
 @dataclass
 class TrackOptions:
+    """How the verified matches are chained into tracks."""
+
+    #: Tracks seen in fewer images (after the ambiguous observations are dropped) are dropped.
     min_track_length: int = 2
     #: Rebuild components that meet an image twice, refusing the unions that cause it.
     conflict_aware: bool = True

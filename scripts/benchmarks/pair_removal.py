@@ -2,9 +2,9 @@
 """Robustness to a sparser view graph: the mapper on copies of a database with a random
 fraction of its verified pairs removed.
 
-    python scripts/pair_removal.py                          # the three Strecha scenes
-    python scripts/pair_removal.py --fractions 0.3 0.5 --seeds 24 --csv out.csv
-    python scripts/pair_removal.py --scenes entry-P10 --fractions 0.3 --seeds 12
+    python scripts/benchmarks/pair_removal.py                          # the three Strecha scenes
+    python scripts/benchmarks/pair_removal.py --fractions 0.3 0.5 --seeds 24 --csv out.csv
+    python scripts/benchmarks/pair_removal.py --scenes entry-P10 --fractions 0.3 --seeds 12
 
 For every scene, fraction and seed a COPY of ``../shared/data/strecha/<scene>/database.db`` loses
 that fraction of its ``two_view_geometries`` rows (seeded), the mapper runs on it, and the model
@@ -33,18 +33,16 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pycolmap
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+from gpsfm_colmap.controllers.mapper import reconstruct
+from gpsfm_colmap.errors import UnverifiedModelError, UserError
+from gpsfm_colmap.evaluation import compare_to_ground_truth
+from gpsfm_colmap.io.database import copy_database
+from gpsfm_colmap.log import logger
+from _common import SHARED_DATA
 
-import pycolmap  # noqa: E402
-
-from gpsfm_colmap.controllers.mapper import reconstruct  # noqa: E402
-from gpsfm_colmap.errors import UnverifiedModelError, UserError  # noqa: E402
-from gpsfm_colmap.evaluation import compare_to_ground_truth  # noqa: E402
-from gpsfm_colmap.io.database import copy_database  # noqa: E402
-from gpsfm_colmap.log import logger  # noqa: E402
-
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "strecha"
+DATA = SHARED_DATA / "strecha"
 SCENES = ["fountain-P11", "Herz-Jesus-P8", "entry-P10"]
 
 

@@ -17,7 +17,7 @@ aligned with ū) from the truth, projected on the 7-D tangent space of the rank-
 * ``kcr``: sqrt(tr V_KCR), V_KCR = σ̄² (Σ_α P_U ξ̄_α ξ̄_αᵀ P_U / (ū, V0[ξ̄_α] ū))⁻₇ from the true F
   and points, σ̄ = σ/f0.
 
-Usage: python scripts/efns_kcr.py [--trials N] [--csv OUT] [--plot OUT.png]
+Usage: python scripts/benchmarks/efns_kcr.py [--trials N] [--csv OUT] [--plot OUT.png]
 """
 
 from __future__ import annotations

@@ -18,9 +18,9 @@ min_consistent_fraction``, gpsfm_colmap.processors.pair_filter), which catches `
 ``matches``; ``--no_reader_check`` turns that off to show what the global stage (triplet
 consistency pruning, robust BA) does alone.  ``both`` is never caught by the filter.
 
-    python scripts/outlier_experiment.py                      # both scenes, all modes
-    python scripts/outlier_experiment.py --scenes synthetic --csv out.csv
-    python scripts/outlier_experiment.py --fractions 0 0.1 0.3 --modes both
+    python scripts/benchmarks/outlier_experiment.py                      # both scenes, all modes
+    python scripts/benchmarks/outlier_experiment.py --scenes synthetic --csv out.csv
+    python scripts/benchmarks/outlier_experiment.py --fractions 0 0.1 0.3 --modes both
 
 "Breaks" = no model, fewer than 90 % of the images registered, a median rotation error above
 2 degrees, or a maximum above 10 degrees (a camera badly misplaced).  ``exit`` is the status the
@@ -44,8 +44,9 @@ from pathlib import Path
 
 import numpy as np
 
-REPO = Path(__file__).resolve().parents[1]
-FOUNTAIN = REPO.parent / "shared" / "data" / "strecha" / "fountain-P11"
+from _common import SHARED_DATA
+
+FOUNTAIN = SHARED_DATA / "strecha" / "fountain-P11"
 MAXID = 2147483647
 FRACTIONS = [0.0, 0.05, 0.1, 0.2, 0.3, 0.5]
 

@@ -1,19 +1,15 @@
 """Accuracy of a reconstruction against ground truth (images matched by name).
 
-Used by the demo, ``scripts/compare_mappers.py`` and the tests: relative rotation error over all
-pairs of registered images (independent of the gauge), camera-centre error after a similarity
-alignment (``pycolmap.estimate_sim3d``), focal error, reprojection error.
-
-In the package's layers it sits beside the pipeline, not in it: it imports only ``scene/`` (and
-the utilities), and only the top (``controllers/``, ``report.py``, ``cli.py``) imports it
-(tests/test_layers.py).
+Used by the demo, the benchmarks (``scripts/benchmarks/``) and the tests: relative rotation error
+over all pairs of registered images (independent of the gauge), camera-centre error after a
+similarity alignment (``pycolmap.estimate_sim3d``), focal error, reprojection error.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from .scene.camera import mean_focal_length
+from ..scene.camera import mean_focal_length
 
 
 def _poses_by_name(rec) -> dict[str, tuple[np.ndarray, np.ndarray, float]]:

@@ -15,8 +15,8 @@ Problems: a synthetic one of Park Gate's size (34 views, 9099 points, ~66k obser
 (tracks normalised per image, a rough start from an 8-point pair and linear resection; Huber
 0.1 px as in the paper's Ceres code).  Prints seconds of each, the ratio, and final costs.
 
-Usage:  python scripts/bench_projective_ba.py [--dataset House] [--scipy-jac analytic|2-point]
-            [--no-scipy] [--views 34 --points 9099]
+Usage:  python scripts/benchmarks/bench_projective_ba.py [--dataset House]
+            [--scipy-jac analytic|2-point] [--no-scipy] [--views 34 --points 9099]
 """
 
 from __future__ import annotations
@@ -24,7 +24,6 @@ from __future__ import annotations
 import argparse
 import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import scipy.io
@@ -35,11 +34,8 @@ from gpsfm_colmap.estimators import projective_ba as pba
 from gpsfm_colmap.estimators.linalg import normalize_rows
 from gpsfm_colmap.estimators.projective_ba import ProjectiveBAOptions, projective_bundle_adjustment
 from gpsfm_colmap.estimators.triangulation import triangulate_tracks
-
-REPO = Path(__file__).resolve().parents[1]
-SHARED = REPO.parent / "shared"
-sys.path.insert(0, str(REPO / "tests"))  # the tests' synthetic scenes
-from synthetic import normal_height, random_unit_intrinsics, ring_cameras  # noqa: E402
+from gpsfm_colmap.evaluation.synthetic import normal_height, random_unit_intrinsics, ring_scene
+from _common import SHARED_DATA
 
 # ----------------------------------------------------------------------------------------------
 # Problems
@@ -49,13 +45,9 @@ from synthetic import normal_height, random_unit_intrinsics, ring_cameras  # noq
 def synthetic_problem(n=34, m=9099, vis=0.21, sigma=1e-3, outliers=0.01, start=0.01, seed=0):
     """Cameras on an arc around unit-scale points, random projective frame, noisy start."""
     rng = np.random.default_rng(seed)
-    P = ring_cameras(n, rng, span=0.8 * np.pi, K=random_unit_intrinsics(), height=normal_height)
-    X = np.hstack([rng.normal(size=(m, 3)), np.ones((m, 1))])
-    V = rng.random((n, m)) < vis
-    V[:3, V.sum(0) < 3] = True
-    view, track = np.nonzero(V)
-    uvw = np.einsum("kij,kj->ki", P[view], X[track])
-    xy = uvw[:, :2] / uvw[:, 2:] + sigma * rng.normal(size=(len(view), 2))
+    P, X, view, track, xy = ring_scene(n, m, rng, span=0.8 * np.pi, K=random_unit_intrinsics(),
+                                       height=normal_height, visibility=vis, min_views=3)
+    xy = xy + sigma * rng.normal(size=(len(view), 2))
     out = rng.random(len(xy)) < outliers
     xy[out] += rng.uniform(-0.5, 0.5, size=(out.sum(), 2))
     H = np.eye(4) + 0.3 * rng.normal(size=(4, 4))
@@ -70,7 +62,7 @@ def synthetic_problem(n=34, m=9099, vis=0.21, sigma=1e-3, outliers=0.01, start=0
 
 def olsson_problem(name: str):
     """An Olsson .mat: tracks normalised per image, rough incremental projective start."""
-    M = scipy.io.loadmat(SHARED / "data" / "olsson" / f"{name}.mat")["M"]
+    M = scipy.io.loadmat(SHARED_DATA / "olsson" / f"{name}.mat")["M"]
     n = M.shape[0] // 2
     seen = (M[0::2] != 0) | (M[1::2] != 0)
     view, track = np.nonzero(seen)
@@ -120,8 +112,8 @@ def scipy_bundle_adjustment(P0, X0, view, track, xy, delta, ftol, jac="analytic"
     tracks, tl = np.unique(track, return_inverse=True)
     X0 = normalize_rows(X0[tracks])
     m, k = len(tracks), len(view)
-    d = pba._obs_delta(delta, view)
-    C = pba._tangent_bases(X0)  # (m, 4, 3)
+    d = pba.observation_delta(delta, view)
+    C = pba.tangent_bases(X0)  # (m, 4, 3)
 
     def unpack(theta):
         p = P0.reshape(n, 12) + theta[: 12 * n].reshape(n, 12)
@@ -136,7 +128,7 @@ def scipy_bundle_adjustment(P0, X0, view, track, xy, delta, ftol, jac="analytic"
 
     def transform(r):
         s = np.einsum("ki,ki->k", r, r)
-        rho, _ = pba._huber(s, d, "huber")
+        rho, _ = pba.robust_loss(s, d, "huber")
         phi = np.sqrt(np.where(s > 0, rho / np.maximum(s, 1e-300), 1.0))
         return s, phi
 
@@ -236,7 +228,7 @@ def main(argv: list[str] | None = None) -> int:
                                  small["xy"])
     run(synthetic_problem(n=args.views, m=args.points), args.scipy_jac, not args.no_scipy)
     if args.dataset:
-        if (SHARED / "data" / "olsson" / f"{args.dataset}.mat").exists():
+        if (SHARED_DATA / "olsson" / f"{args.dataset}.mat").exists():
             run(olsson_problem(args.dataset), args.scipy_jac, not args.no_scipy)
         else:
             print(f"(skipping {args.dataset}: ../shared/data/olsson not found)")

@@ -1,20 +1,23 @@
 #!/usr/bin/env python
 """Time and memory of the projective core's stages against the survey size (issue #14, item 5).
 
-    python scripts/projective_scale.py --images 100 200 500 1000 --csv projective_scale.csv
-    python scripts/projective_scale.py --images 1000 --keep work/      # keep the databases
+    python scripts/benchmarks/projective_scale.py --images 100 200 500 1000 \
+        --csv projective_scale.csv
+    python scripts/benchmarks/projective_scale.py --images 1000 --keep work/   # keep the databases
 
-For each N a synthetic aerial survey of about N images is generated (``scripts/survey.py``, no
-descriptor blobs: they are never read), then ONE CHILD PROCESS per N runs what the mapper runs
-before the projective core — read, pair filter, EFNS, conflict-aware tracks, the view graph,
-the core tracks (``core_tracks_per_image``) — and the projective core: triplet cover, ADMM,
-cameras, triangulation, and the projective BA cut to ``--ba_iterations`` Levenberg–Marquardt
-iterations per stage (its time per iteration is what grows; a full BA at 1000 images is a
-matter for the mapper's benchmark, ``scripts/survey_benchmark.py``).  The view-graph cleaning
-is off (``--clean`` turns it on and times it too).  Per N: images, verified pairs, triplets
-(candidates / in the cover), ADMM iterations, seconds of each stage, BA seconds per iteration,
-the child's peak resident memory, and the growth exponent of each stage between successive N
-(log t / log N).  Our mapper's defaults otherwise (all cores unless ``--threads``).
+For each N a synthetic aerial survey of about N images is generated
+(``gpsfm_colmap.evaluation.survey``, no descriptor blobs: they are never read), then ONE CHILD
+PROCESS per N (``_common.run_child``, its output to ``projective_scale.log`` beside the survey's
+database) runs what the mapper runs before the projective core — read, pair filter, EFNS,
+conflict-aware tracks, the view graph, the core tracks (``core_tracks_per_image``) — and the
+projective core: triplet cover, ADMM, cameras, triangulation, and the projective BA cut to
+``--ba_iterations`` Levenberg–Marquardt iterations per stage (its time per iteration is what
+grows; a full BA at 1000 images is a matter for the mapper's benchmark,
+``survey_benchmark.py``).  The view-graph cleaning is off (``--clean`` turns it on and times it
+too).  Per N: images, verified pairs, triplets (candidates / in the cover), ADMM iterations,
+seconds of each stage, BA seconds per iteration, the child's peak resident memory (measured by
+``/usr/bin/time``), and the growth exponent of each stage between successive N (log t / log N).
+Our mapper's defaults otherwise (all cores unless ``--threads``).
 """
 
 from __future__ import annotations
@@ -24,16 +27,12 @@ import csv
 import json
 import math
 import os
-import resource
-import subprocess
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-REPO = Path(__file__).resolve().parents[1]
-sys.path.insert(0, str(REPO))
-sys.path.insert(0, str(REPO / "scripts"))
+from _common import run_child
 
 STAGES = ["read", "cleaning", "efns", "tracks", "cover", "admm", "cameras", "triangulation",
           "ba"]
@@ -41,45 +40,40 @@ STAGES = ["read", "cleaning", "efns", "tracks", "cover", "admm", "cameras", "tri
 
 def child(db: str, ba_iterations: int, clean: bool, threads: int,
           cg_tolerance: float | None = None) -> dict:
-    """The stages up to and through the projective core, on ``db`` (run in its own process)."""
+    """The stages up to and through the projective core, on ``db`` (run in its own process):
+    the mapper's own front end (controllers.front_end) under its run plan, then the projective
+    stage on the largest component."""
     import dataclasses
 
     import numpy as np
 
-    from gpsfm_colmap.controllers import mapper as M
-    from gpsfm_colmap.scene.tracks import build_tracks
-    from gpsfm_colmap.scene.view_graph import ViewGraph
+    from gpsfm_colmap.controllers.component import component_problem, projective_stage
+    from gpsfm_colmap.controllers.finish import ComponentInputs
+    from gpsfm_colmap.controllers.front_end import run_front_end
+    from gpsfm_colmap.controllers.options import MapperOptions
+    from gpsfm_colmap.controllers.plan import RunPlan, seed_pycolmap
+    from gpsfm_colmap.log import StageTimer
 
-    options = M.MapperOptions(num_threads=threads, clean_view_graph=clean)
-    options = M._with_threads(options)
-    M._seed_everything(options)
-    t = {}
+    plan = RunPlan.resolve(MapperOptions(num_threads=threads, clean_view_graph=clean))
+    options = plan.options
+    seed_pycolmap(options.seed)
+    timer = StageTimer()
+    front = run_front_end(db, options, timer)
+    names = {"read database": "read", "view-graph cleaning": "cleaning",
+             "EFNS fundamental matrices": "efns", "tracks and view graph": "tracks"}
+    t = {names[k]: v for k, v in timer.times.items()}
+    data, pairs = front.data, front.pairs
     t0 = time.perf_counter()
-    data = M.read_stage(db, options)
-    t["read"] = time.perf_counter() - t0
-    down = frozenset()
-    if clean:
-        t0 = time.perf_counter()
-        data, cleaning = M.view_graph_cleaning_stage(data, options)
-        down = frozenset((s.image_id1, s.image_id2) for s in cleaning.suspects)
-        t["cleaning"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    F, summary = M.refine_fundamental_matrices(data, options)
-    pairs = M.pairs_for_tracks(data, summary, options)
-    t["efns"] = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    tracks = build_tracks(data.keypoints, pairs, options.tracks, last=down)
-    graph = ViewGraph.from_pairs(pairs)
-    comps = graph.components()
-    comp = max(comps, key=lambda c: c.size)
-    problem = M.component_problem(data, tracks, graph.subgraph(comp), F, options, down)
-    t["tracks"] = time.perf_counter() - t0
+    comp = max(front.graph.components(), key=lambda c: c.size)
+    inputs = ComponentInputs(data, front.tracks, front.F, front.down_weighted, None)
+    problem = component_problem(inputs, front.graph.subgraph(comp), options)
+    t["tracks"] += time.perf_counter() - t0
     ba = options.projective.ba
     if ba_iterations > 0:
         ba = dataclasses.replace(ba, max_iterations=ba_iterations)
     if cg_tolerance is not None:
         ba = dataclasses.replace(ba, cg_tolerance=cg_tolerance)
-    proj = M.projective_stage(problem, dataclasses.replace(options.projective, ba=ba))
+    proj = projective_stage(problem, dataclasses.replace(options.projective, ba=ba))
     for k in ("cover", "admm", "cameras", "triangulation", "ba"):
         t[k] = float(proj.times.get(k, 0.0))
     ba_its = sum(int(s.get("iterations", 0)) for s in (proj.ba_stages or []))
@@ -90,8 +84,7 @@ def child(db: str, ba_iterations: int, clean: bool, threads: int,
                 ba_iterations=ba_its, ba_s_per_iteration=t["ba"] / max(ba_its, 1),
                 registered=int(np.sum(proj.registered)), seconds=t,
                 ba_final_cost=float(proj.ba_final_cost),
-                median_error_px=float(np.nanmedian(proj.obs_residual_px)),
-                peak_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0)
+                median_error_px=float(np.nanmedian(proj.obs_residual_px)))
 
 
 def main(argv=None) -> int:
@@ -122,7 +115,7 @@ def main(argv=None) -> int:
                                            None if cg == "-" else float(cg))))
         return 0
 
-    from survey import SurveyConfig, make_survey
+    from gpsfm_colmap.evaluation.survey import SurveyConfig, make_survey
 
     root = args.keep or Path(tempfile.mkdtemp(prefix="projective_scale_"))
     rows = []
@@ -140,16 +133,17 @@ def main(argv=None) -> int:
         cmd = [sys.executable, __file__, "--child", str(db), str(args.ba_iterations),
                "1" if args.clean else "0", str(args.threads),
                "-" if args.cg_tolerance is None else str(args.cg_tolerance)]
-        t0 = time.perf_counter()
-        out = subprocess.run(cmd, capture_output=True, text=True)
-        wall = time.perf_counter() - t0
-        line = next((x for x in out.stdout.splitlines() if x.startswith("RESULT ")), None)
-        if out.returncode != 0 or line is None:
-            print(f"[N={n}] child failed (exit {out.returncode}):\n{out.stderr[-3000:]}",
+        log = work / "projective_scale.log"
+        run = run_child(cmd, log)
+        text = log.read_text(errors="replace")
+        line = next((x for x in text.splitlines() if x.startswith("RESULT ")), None)
+        if run["exit"] != 0 or line is None:
+            print(f"[N={n}] child failed (exit {run['exit']}):\n{text[-3000:]}",
                   file=sys.stderr)
             continue
         r = json.loads(line[7:])
-        r["wall"] = wall
+        r["wall"] = run["seconds"]
+        r["peak_mb"] = run["maxrss_MB"]
         rows.append(r)
         print(f"[N={r['images']}] " + ", ".join(f"{k} {v:.2f} s" for k, v in
                                                 r["seconds"].items())

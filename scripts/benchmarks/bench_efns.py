@@ -9,7 +9,7 @@ pairs on one thread (``num_threads=1``, numba's pool at 1); the JIT is warmed up
 time (compile or cache load) reported apart.  Prints ms per pair of each route, their ratio and
 the largest difference of the two routes' F (sign-aligned) and costs.
 
-Usage: python scripts/bench_efns.py [--pairs 200] [--matches 400] [--repeat 3] [--seed 0]
+Usage: python scripts/benchmarks/bench_efns.py [--pairs 200] [--matches 400] [--repeat 3] [--seed 0]
        [--profile numpy|numba]
 """
 

@@ -1,6 +1,7 @@
-"""Synthetic aerial surveys as COLMAP databases, with ground truth (used by survey_benchmark.py).
+"""Synthetic aerial surveys as COLMAP databases, with ground truth (used by the benchmarks
+``scripts/benchmarks/survey_benchmark.py`` and ``projective_scale.py``).
 
-    from survey import SurveyConfig, make_survey
+    from gpsfm_colmap.evaluation.survey import SurveyConfig, make_survey
     stats = make_survey(SurveyConfig(n_images=50), "work/database.db")   # also writes work/gt/
 
 The scene (metres; x east, y north, z up):

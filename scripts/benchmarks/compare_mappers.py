@@ -1,7 +1,8 @@
 #!/usr/bin/env python
 """gpsfm-colmap against pycolmap's incremental and global (GLOMAP) mappers on one database.
 
-    python scripts/compare_mappers.py DB [--gt GT_MODEL] [--image_path DIR] [--csv OUT.csv]
+    python scripts/benchmarks/compare_mappers.py DB [--gt GT_MODEL] [--image_path DIR] \
+        [--csv OUT.csv]
 
 Each mapper runs on its own temporary copy of the database (pycolmap's mappers open databases
 read-write), in this one process, so the times are comparable; the ratio column is each
@@ -26,15 +27,13 @@ import time
 from pathlib import Path
 
 import numpy as np
+import pycolmap
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-import pycolmap  # noqa: E402
-
-from gpsfm_colmap.controllers.mapper import MapperOptions, reconstruct  # noqa: E402
-from gpsfm_colmap.errors import UnverifiedModelError  # noqa: E402
-from gpsfm_colmap.evaluation import compare_to_ground_truth  # noqa: E402
-from gpsfm_colmap.io.database import copy_database, read_database  # noqa: E402
+from gpsfm_colmap.controllers.mapper import MapperOptions, reconstruct
+from gpsfm_colmap.errors import UnverifiedModelError
+from gpsfm_colmap.evaluation import compare_to_ground_truth
+from gpsfm_colmap.io.database import copy_database, read_database
+from _common import pycolmap_mapper
 
 COLUMNS = ["mapper", "seconds", "ratio", "models", "registered", "images", "points",
            "reproj_px", "focal_px", "rot_median_deg", "rot_max_deg", "pos_median", "pos_max",
@@ -60,14 +59,11 @@ def run_one(name: str, db: Path, image_path: str, work: Path) -> tuple[float, di
         except UnverifiedModelError as e:  # the CLI's exit 3: no model written as a success
             print(f"gpsfm-colmap: {e}", file=sys.stderr)
             models = {}
-    elif name == "incremental":
-        models = pycolmap.incremental_mapping(db_copy, image_path, out)
+    elif name in ("incremental", "global"):
+        models = pycolmap_mapper(name, db_copy, image_path, out)
     elif name == "incremental-pp":
-        models = pycolmap.incremental_mapping(
-            db_copy, image_path, out,
-            options=pycolmap.IncrementalPipelineOptions(ba_refine_principal_point=True))
-    elif name == "global":
-        models = pycolmap.global_mapping(db_copy, image_path, out)
+        models = pycolmap_mapper("incremental", db_copy, image_path, out,
+                                 refine_principal_point=True)
     else:
         raise ValueError(name)
     return time.perf_counter() - t0, models

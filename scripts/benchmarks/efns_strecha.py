@@ -6,7 +6,7 @@ stored F and >= 15 inliers are refined in one batched call; prints the total and
 (and the same pairs one call at a time, as a ratio), and for how many pairs EFNS lowered the
 Gold-Standard (optimal-correction) error of COLMAP's stored F, recomputed here for both F.
 
-Usage: python scripts/efns_strecha.py [DB ...] [--init given|taubin|ls] [--csv OUT]
+Usage: python scripts/benchmarks/efns_strecha.py [DB ...] [--init given|taubin|ls] [--csv OUT]
 """
 
 from __future__ import annotations
@@ -27,10 +27,9 @@ from gpsfm_colmap.estimators.efns import (
     gold_standard_cost,
 )
 from gpsfm_colmap.io.database import CONFIG_NAMES, read_database
+from _common import SHARED_DATA
 
-DEFAULT_DBS = sorted(
-    (Path(__file__).resolve().parents[2] / "shared" / "data" / "strecha").glob("*/database.db")
-)
+DEFAULT_DBS = sorted((SHARED_DATA / "strecha").glob("*/database.db"))
 
 
 def refine_database(path: Path, opts: EFNSOptions, single: bool) -> tuple[dict, list[dict]]:

@@ -1,20 +1,21 @@
 #!/usr/bin/env python
 """gpsfm-colmap against pycolmap's incremental and global mappers on synthetic aerial surveys.
 
-    python scripts/survey_benchmark.py --images 50 100 200 --csv survey.csv
-    python scripts/survey_benchmark.py --strip --images 30 --csv strip.csv --keep work/
+    python scripts/benchmarks/survey_benchmark.py --images 50 100 200 --csv survey.csv
+    python scripts/benchmarks/survey_benchmark.py --strip --images 30 --csv strip.csv --keep work/
 
-For each N: a survey of ~N images is generated (scripts/survey.py: terrain with relief and
-buildings, oblique cameras on serpentine flight lines, or with ``--strip`` one straight line
-with 1.5 m of jitter; keypoints with 1 px noise and clutter, raw matches with 10 % wrong ones,
-F-RANSAC verified pairs, descriptors) into a new COLMAP database, with its ground truth in
-``gt/``.  Then each mapper runs in its own child process, one at a time, on its own copy of the
-database: ``gpsfm-colmap mapper`` (the CLI, as a user runs it), ``pycolmap.incremental_mapping``
-and ``pycolmap.global_mapping``.  Per mapper: wall time of the child, peak memory (ru_maxrss of
-that child, from wait4), exit code, registered images of the largest model, and its accuracy
-against the truth (gpsfm_colmap.evaluation.compare_to_ground_truth: relative rotation error over
-all pairs, camera-centre error after a similarity alignment, in metres).  Our mapper's time per
-stage is parsed from its summary line on stderr.
+For each N: a survey of ~N images is generated (gpsfm_colmap.evaluation.survey: terrain with
+relief and buildings, oblique cameras on serpentine flight lines, or with ``--strip`` one
+straight line with 1.5 m of jitter; keypoints with 1 px noise and clutter, raw matches with 10 %
+wrong ones, F-RANSAC verified pairs, descriptors) into a new COLMAP database, with its ground
+truth in ``gt/``.  Then each mapper runs in its own child process (_common.run_child), one at a
+time, on its own copy of the database: ``gpsfm-colmap mapper`` (the CLI, as a user runs it),
+``pycolmap.incremental_mapping`` and ``pycolmap.global_mapping`` (_common.pycolmap_mapper).  Per
+mapper: wall time of the child, peak memory (that child's maximum resident set, from
+/usr/bin/time), exit code, registered images of the largest model, and its accuracy against the
+truth (gpsfm_colmap.evaluation.compare_to_ground_truth: relative rotation error over all pairs,
+camera-centre error after a similarity alignment, in metres).  Our mapper's time per stage is
+parsed from its summary line on stderr.
 
 The table goes to stdout, one CSV row per N to ``--csv``.  Children's logs are kept under
 ``--keep DIR`` (with the databases, truth and models); without it everything is temporary.
@@ -28,51 +29,17 @@ import json
 import os
 import re
 import shutil
-import signal
 import subprocess
 import sys
 import tempfile
-import threading
-import time
 from pathlib import Path
 
 import numpy as np
 
-HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE.parent))
-sys.path.insert(0, str(HERE))
-
-from survey import SurveyConfig, make_survey  # noqa: E402
+from gpsfm_colmap.evaluation.survey import SurveyConfig, make_survey
+from _common import pycolmap_mapper_command, run_child
 
 MAPPERS = ("ours", "incremental", "global")
-
-#: Runs one pycolmap mapper: argv = mapper, database, image folder, output folder, threads.
-_PYCOLMAP_CHILD = r"""
-import sys, time
-import pycolmap
-name, db, images, out, threads = sys.argv[1:6]
-pycolmap.logging.minloglevel = 2
-if name == "incremental":
-    opt = pycolmap.IncrementalPipelineOptions()
-    if int(threads) > 0:
-        opt.num_threads = int(threads)
-    t0 = time.perf_counter()
-    models = pycolmap.incremental_mapping(db, images, out, opt)
-else:
-    opt = pycolmap.GlobalPipelineOptions()
-    if int(threads) > 0:
-        opt.num_threads = int(threads)
-    t0 = time.perf_counter()
-    models = pycolmap.global_mapping(db, images, out, opt)
-t = time.perf_counter() - t0
-for k, rec in models.items():   # both write out/k already; make sure every model is there
-    d = f"{out}/{k}"
-    import os
-    os.makedirs(d, exist_ok=True)
-    rec.write(d)
-print(f"MAPPER_SECONDS {t:.6f}")
-print("MAPPER_MODELS " + " ".join(f"{k}:{r.num_reg_images()}" for k, r in models.items()))
-"""
 
 
 def _has_cli_flag(flag: str) -> bool:
@@ -82,52 +49,6 @@ def _has_cli_flag(flag: str) -> bool:
         return flag in r.stdout
     except Exception:
         return False
-
-
-_TIME = Path("/usr/bin/time").exists()
-
-
-def run_child(cmd: list[str], log: Path, timeout_s: float, env: dict) -> dict:
-    """Run ``cmd`` with stdout+stderr to ``log``; wall time, exit code and that child's peak RSS.
-
-    The peak RSS comes from ``/usr/bin/time`` where there is one: Linux carries a process's
-    ru_maxrss across fork + exec, so wait4 on a child of this (big) process reports at least
-    this process's own size; time's own child starts from a small process.
-    """
-    rss_file = log.with_name(log.stem + ".rss")
-    if _TIME:
-        cmd = ["/usr/bin/time", "-o", str(rss_file), "-f", "%M"] + cmd
-    with open(log, "w") as f:
-        t0 = time.perf_counter()
-        # its own process group: a timeout ends the mapper too, not only /usr/bin/time
-        p = subprocess.Popen(cmd, stdout=f, stderr=subprocess.STDOUT, env=env,
-                             start_new_session=True)
-        killed = []
-
-        def _kill():
-            killed.append(True)
-            try:
-                os.killpg(p.pid, signal.SIGKILL)
-            except OSError:
-                pass
-
-        timer = threading.Timer(timeout_s, _kill)
-        timer.start()
-        try:
-            _, status, ru = os.wait4(p.pid, 0)
-        finally:
-            timer.cancel()
-        seconds = time.perf_counter() - t0
-    code = os.waitstatus_to_exitcode(status)
-    p.returncode = code  # reaped here; Popen must not wait again
-    maxrss_kb = float(ru.ru_maxrss)
-    if _TIME:
-        try:  # time writes "Command exited with non-zero status N" first when it fails
-            maxrss_kb = float(rss_file.read_text().split()[-1])
-        except (OSError, ValueError, IndexError):
-            maxrss_kb = float("nan")
-    return {"seconds": seconds, "exit": code, "maxrss_MB": maxrss_kb / 1024.0,
-            "timed_out": bool(killed)}
 
 
 def load_models(out: Path) -> list:
@@ -178,8 +99,7 @@ def run_mapper(name: str, db: Path, work: Path, gt, n_images: int, args, env) ->
         cmd += list(args.ours_args)
     else:
         out.mkdir()
-        cmd = [sys.executable, "-c", _PYCOLMAP_CHILD, name, str(db_copy), str(images), str(out),
-               str(args.threads or 0)]
+        cmd = pycolmap_mapper_command(name, db_copy, images, out, args.threads or 0)
     log = d / "log.txt"
     r = run_child(cmd, log, args.timeout, env)
     text = log.read_text(errors="replace")
@@ -269,8 +189,6 @@ def main(argv=None) -> int:
     args._ours_threads_flag = "ours" in args.mappers and args.threads and \
         _has_cli_flag("--num_threads")
     env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([str(HERE.parent)] + (
-        [env["PYTHONPATH"]] if env.get("PYTHONPATH") else []))
     if args.threads:
         for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
             env[k] = str(args.threads)
