@@ -364,7 +364,7 @@ def _empty_job(n_clusters: int):
 
 def test_pool_survives_a_dead_worker():
     """A worker that dies costs its cluster only; the others run on the remaining worker."""
-    from gpsfm_colmap.controllers.cluster_pool import ClusterJob, ClusterPool, ClusterTask
+    from gpsfm_colmap.controllers.cluster_pool import ClusterPool, ClusterTask
 
     job = _empty_job(4)
     tasks = [ClusterTask(k, np.arange(3)) for k in range(1, 4)]
@@ -384,7 +384,7 @@ def test_pool_skips_a_decision_its_task_did_not_ask_for():
     a worker whose task ended before it asked for the decision (here: the job has no data, so
     the cluster fails at once) skips the ``pp`` line and takes its next task.  (That a waiting
     cluster gets the decision: test_partitioned_component_is_one_verified_model.)"""
-    from gpsfm_colmap.controllers.cluster_pool import ClusterJob, ClusterPool, ClusterTask
+    from gpsfm_colmap.controllers.cluster_pool import ClusterPool, ClusterTask
 
     job = _empty_job(5)
     with ClusterPool(2, job) as pool:
@@ -405,7 +405,7 @@ def test_pool_gives_up_a_cluster_whose_worker_hangs():
     is given up (not run again), the others finish on the other worker."""
     import signal
 
-    from gpsfm_colmap.controllers.cluster_pool import ClusterJob, ClusterPool, ClusterTask
+    from gpsfm_colmap.controllers.cluster_pool import ClusterPool, ClusterTask
 
     job = _empty_job(4)
     tasks = [ClusterTask(k, np.arange(3)) for k in range(1, 4)]
