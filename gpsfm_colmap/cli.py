@@ -68,6 +68,11 @@ class _ArgumentParser(argparse.ArgumentParser):
             if tok in commands:  # the subcommand's parser checks the rest
                 self._error_prog = f"{self.prog} {tok}"
                 break
+            if commands and not tok.startswith("-"):  # a mistyped command, named first
+                near = difflib.get_close_matches(tok, list(commands), n=1, cutoff=0.6)
+                self.error(f"unknown command {tok!r}" + (f" (did you mean {near[0]}?)" if near
+                                                         else "")
+                           + f"; the commands: {', '.join(commands)}")
             if tok.startswith("-") and not _NUMBER.match(tok):
                 name = tok.split("=", 1)[0]
                 if name not in known:
@@ -244,6 +249,7 @@ _CLI_OPTIONS: list[tuple[str, str, str]] = [
 
 
 def cmd_inspect(args: argparse.Namespace) -> int:
+    from .controllers.front_end import nothing_to_map
     from .controllers.options import MapperOptions
     from .io.database import check_lock_timeout, read_database
     from .processors.pair_filter import filter_pairs
@@ -300,6 +306,9 @@ def cmd_inspect(args: argparse.Namespace) -> int:
         more = f" (+{len(unmatched) - 10} more)" if len(unmatched) > 10 else ""
         out.append(f"Images in no usable pair: {len(unmatched)}: {names}{more}")
     out.append(f"Read in {t_read:.3f} s, tracks and view graph in {t_all - t_read:.3f} s")
+    why = nothing_to_map(data)
+    if why:  # (the mapper's refusal, as a hint: inspect shows the database all the same)
+        out.append(f"Nothing to map: {why}")
     print("\n".join(out))
     return 0
 
@@ -399,7 +408,7 @@ def build_parser() -> argparse.ArgumentParser:
                        formatter_class=_formatter)
     p.add_argument("--database_path", required=True, help="COLMAP database (read only)")
     p.add_argument("--image_path", default=None,
-                   help="folder of the images (only used to colour the points; may be missing)")
+                   help="folder of the images (they colour the points; it must exist if given)")
     p.add_argument("--output_path", required=True,
                    help="folder for the models: OUT/0, OUT/1, ... (created if missing)")
     _add_lock_timeout(p)

@@ -473,10 +473,11 @@ def test_a_first_compile_is_announced(tmp_path, monkeypatch, caplog):
 
 
 @pytest.mark.parametrize("first", ["gpsfm_colmap", "pycolmap"])
-def test_numba_is_not_used_where_pycolmap_broke_zlib(first):
-    """pycolmap's wheels break a zlib module imported after them, and numba compresses its
-    kernels' names with zlib: after ``import pycolmap`` first the kernels are not used (a
-    warning; numpy), after ``import gpsfm_colmap`` first they are.  In a child process."""
+def test_compiled_kernels_are_used_whichever_is_imported_first(first, tmp_path):
+    """pycolmap's wheels break a zlib module imported after them (docs/limits.md), and numba
+    compresses the names of what it compiles with zlib: after ``import pycolmap`` first the
+    kernels are used all the same, and numba compiles without aborting the process (a fresh
+    function, in a fresh cache; in a child process, where an abort is an exit code)."""
     import os
     import subprocess
     import sys
@@ -487,14 +488,17 @@ def test_numba_is_not_used_where_pycolmap_broke_zlib(first):
         pytest.skip("numba is not installed (or GPSFM_NO_NUMBA is set)")
     code = (f"import {first}, gpsfm_colmap, pycolmap\n"
             "from gpsfm_colmap.estimators import kernels\n"
-            "print(kernels.zlib_after_pycolmap(), kernels.available())\n")
+            "print(kernels.zlib_after_pycolmap(), kernels.available())\n"
+            "import numba\n"
+            "print(numba.njit(lambda x: 2 * x + 1)(20))\n")
     # (no coverage hooks in the child: they would import zlib before anything else)
     env = {k: v for k, v in os.environ.items() if not k.startswith("COV_")}
+    env["NUMBA_CACHE_DIR"] = str(tmp_path)
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
-                         timeout=120, check=True, env=env)
-    broken = first == "pycolmap"
-    assert out.stdout.split() == [str(broken), str(not broken)]
-    assert ("numpy routes are used" in out.stderr) == broken
+                         timeout=120, env=env)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split() == [str(first == "pycolmap"), "True", "41"]
+    assert "numpy routes" not in out.stderr
 
 
 @pytest.mark.parametrize("user", [None, "ACTIVE"])

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from gpsfm_colmap.cli import main
-from cli_outcomes import assert_outcome, mapper_args, run_cli
+from cli_outcomes import assert_outcome, exit_code, mapper_args, run_cli
 from conftest import make_synthetic_database, pid_of, sha256, variant
 
 IS_ROOT = hasattr(os, "geteuid") and os.geteuid() == 0
@@ -215,3 +215,44 @@ def test_missing_matplotlib_fails_before_the_run(synthetic_db, tmp_path, monkeyp
     lines = err.strip().splitlines()
     assert len(lines) == 1 and "matplotlib" in lines[0] and "pip install" in lines[0], err
     assert not out.exists() and not report.exists()
+
+
+# -- what a COLMAP user expects of the command line -----------------------------------------------
+def test_a_missing_image_folder_is_refused(base, tmp_path):
+    """``colmap mapper`` refuses an --image_path that does not exist; so does ours, before it
+    runs (not a model with every point black)."""
+    out, sha = tmp_path / "out", sha256(base)
+    r = run_cli(*mapper_args(base, out, "--image_path", tmp_path / "no_such_folder"))
+    assert_outcome(r.returncode, r.stderr, 2, r"Image path .*no_such_folder is not a folder",
+                   base, sha, out)
+
+
+def test_a_refused_run_leaves_the_output_folder_as_it_was(base, tmp_path):
+    """A folder that already holds a model: refused, and its entries and modification time
+    are as they were (no probe written into it first)."""
+    out = tmp_path / "models"
+    (out / "0").mkdir(parents=True)
+    (out / "0" / "keep.txt").write_text("mine")
+    os.utime(out, ns=(1_000_000_000, 1_000_000_000))
+    before = (sorted(p.name for p in out.iterdir()), out.stat().st_mtime_ns)
+    r = run_cli(*mapper_args(base, out))
+    assert r.returncode == 2 and "already holds models" in r.stderr
+    assert (sorted(p.name for p in out.iterdir()), out.stat().st_mtime_ns) == before
+
+
+def test_a_mistyped_command_is_named(capsys):
+    code = exit_code(["maper", "--database_path", "x.db", "--output_path", "out"])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert err.strip() == ("gpsfm-colmap: error: unknown command 'maper' (did you mean mapper?); "
+                           "the commands: inspect, view_graph_check, mapper, demo")
+
+
+def test_inspect_says_what_to_run_first(base, tmp_path):
+    """``inspect`` shows a database that no matcher has run on, and gives the mapper's hint."""
+    db = variant(base, tmp_path / "nopairs.db", "DELETE FROM two_view_geometries")
+    r = run_cli("inspect", "--database_path", db)
+    assert r.returncode == 0, r.stderr
+    assert "Verified pairs: 0" in r.stdout
+    assert ("Nothing to map: Database " in r.stdout
+            and "has no verified image pairs; run a colmap matcher" in r.stdout)

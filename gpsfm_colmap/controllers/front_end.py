@@ -67,18 +67,26 @@ def read_stage(database_path: str | os.PathLike, options: MapperOptions) -> Data
     """The database, read-only, with the pairs whose matches disagree with their own F
     filtered out; a user's mistake (nothing extracted, nothing matched) is one sentence."""
     data = filter_pairs(read_database(database_path, options.read), options.pair_filter)
+    why = nothing_to_map(data)
+    if why:
+        raise UserError(why)
+    return data
+
+
+def nothing_to_map(data: DatabaseData) -> str | None:
+    """Why the database as read gives the mapper nothing to work on, as the sentence a user
+    reads (what to run first); None when it has usable pairs."""
     if not data.images:
-        raise UserError(f"Database {data.path} has no images; run colmap feature_extractor first.")
+        return f"Database {data.path} has no images; run colmap feature_extractor first."
     if not data.keypoints:
-        raise UserError(f"Database {data.path} has no keypoints; run colmap feature_extractor.")
+        return f"Database {data.path} has no keypoints; run colmap feature_extractor."
     if data.num_verified_pairs == 0:
-        raise UserError(f"Database {data.path} has no verified image pairs; "
-                        "run a colmap matcher (e.g. exhaustive_matcher) first.")
+        return (f"Database {data.path} has no verified image pairs; "
+                "run a colmap matcher (e.g. exhaustive_matcher) first.")
     if not data.pairs:
         reasons = ", ".join(f"{k}: {v}" for k, v in data.excluded.items())
-        raise UserError(f"None of the {data.num_verified_pairs} verified pairs can be used "
-                        f"({reasons}).")
-    return data
+        return f"None of the {data.num_verified_pairs} verified pairs can be used ({reasons})."
+    return None
 
 
 def view_graph_cleaning_stage(data: DatabaseData, options: MapperOptions

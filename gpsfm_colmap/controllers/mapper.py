@@ -115,12 +115,16 @@ def reconstruct(
     """Reconstruct a COLMAP database; returns ``{k: pycolmap.Reconstruction}`` (largest first).
 
     ``output_path``, if given, receives ``output_path/k`` per model, each written completely or
-    not at all.  ``image_path`` only colours the points (it may be missing or hold no images).
-    The database is only read.
+    not at all.  ``image_path``, if given, must be a folder (as COLMAP's mapper asks): the
+    images found in it colour the points.  The database is only read.
     """
     options = options or MapperOptions()
     options.validate()
     check_database_path(database_path)  # a wrong path fails before the output folder is made
+    if image_path is not None and not Path(image_path).is_dir():
+        raise UserError(f"Image path {image_path} is not a folder; give the folder that colmap "
+                        "feature_extractor read the images from, or leave --image_path out "
+                        "(the points are then not coloured).")
     if report_path is not None:
         from ..report import require_matplotlib
 
@@ -142,7 +146,7 @@ def reconstruct(
     recs = [m.reconstruction for m in kept]
     for rec in recs:  # as COLMAP's mappers do: centred, camera centres spanning `extent` 10
         rec.normalize()  # (the projective cameras are in their own frame: left as they are)
-    if image_path is not None and Path(image_path).is_dir():
+    if image_path is not None:
         colour_points(recs, Path(image_path))
     from ..report import log_summary
 

@@ -37,18 +37,20 @@ def prepare_output_path(output_path: str | os.PathLike, overwrite: bool = False)
     except OSError as e:
         raise UserError(f"Cannot create the output folder {out}: {e.strerror}; "
                         "choose another --output_path.") from None
-    try:  # a real write, not os.access: root passes permission bits, not a read-only mount
-        probe = tempfile.mkdtemp(prefix=".tmp-probe-", dir=out)
-        os.rmdir(probe)
-    except OSError as e:
-        raise UserError(f"Output folder {out} is not writable ({e.strerror}); "
-                        "choose another --output_path.") from None
+    # (refused before the write probe below: a refused run leaves the folder as it was, its
+    # modification time included)
     existing = sorted(p.name for p in out.iterdir() if p.is_dir() and p.name.isdigit())
     if existing and not overwrite:
         raise UserError(
             f"Output folder {out} already holds models ({', '.join(existing)}); "
             "choose another --output_path or pass --overwrite 1."
         )
+    try:  # a real write, not os.access: root passes permission bits, not a read-only mount
+        probe = tempfile.mkdtemp(prefix=".tmp-probe-", dir=out)
+        os.rmdir(probe)
+    except OSError as e:
+        raise UserError(f"Output folder {out} is not writable ({e.strerror}); "
+                        "choose another --output_path.") from None
     return out
 
 

@@ -72,13 +72,12 @@ _WHAT = {"projective_ba": "the projective BA's kernels", "admm": "the ADMM proje
 def zlib_after_pycolmap() -> bool:
     """True when Python's ``zlib`` module was first imported after pycolmap's extension.
 
-    pycolmap's 4.2 Linux wheels carry their own zlib, and a ``zlib`` module loaded after them
-    frees memory it does not own: ``import pycolmap, zlib; zlib.compressobj()...flush()``
-    aborts the process ("double free or corruption").  numba compresses every function's
-    mangled name with ``zlib`` when it compiles or looks up a kernel, so in such a process
-    the first kernel call can abort it.  ``gpsfm_colmap/__init__.py`` imports ``zlib`` first,
-    so only a script that imports pycolmap before gpsfm_colmap (and zlib) meets this; the
-    order of ``sys.modules`` (insertion order) tells.
+    pycolmap's 4.2 Linux wheels export zlib's symbols from their extension (``deflate``,
+    ``deflateReset``, ...), which also loads the system's ``libz.so.1``: that library's own
+    calls then bind to the extension's copies, so a ``zlib`` module loaded afterwards aborts
+    the process on its first stream (``import pycolmap, zlib; zlib.compress(b"x" * 400)``:
+    "free(): invalid pointer"; docs/limits.md).  The order of ``sys.modules`` (insertion
+    order) tells.
     """
     import sys
 
@@ -88,20 +87,66 @@ def zlib_after_pycolmap() -> bool:
     return "zlib" not in sys.modules or names.index("zlib") > names.index("pycolmap._core")
 
 
+#: The child that mangles for :func:`_mangle_in_a_child`: zlib in a process without pycolmap.
+_MANGLE_CHILD = (
+    "import base64, json, sys, zlib\n"
+    "a = json.load(sys.stdin)\n"
+    "c = zlib.compressobj(zdict=base64.b64decode(a['zdict']), level=zlib.Z_BEST_COMPRESSION,"
+    " **a['config'])\n"
+    "out = c.compress(a['summary'].encode()) + c.flush()\n"
+    "sys.stdout.write(base64.b64encode(out).decode())\n")
+
+
+def _mangle_in_a_child(numba) -> bool:
+    """numba's one use of zlib made safe in a process where pycolmap broke it
+    (:func:`zlib_after_pycolmap`): the name a compile gives each set of compiler flags
+    (``TargetConfig.get_mangle_string``, zlib-compressed) computed by a Python child
+    process that never loads pycolmap — the same bytes, so the kernels in numba's on-disk
+    cache are the same ones as in any other process — and kept per flag set (a run's
+    kernels use a handful).  Loading a kernel from the cache does not mangle.  False when
+    the child cannot run (the numpy routes are then used)."""
+    import base64
+    import json
+    import subprocess
+    import sys
+
+    from numba.core import targetconfig
+
+    names: dict = {}
+
+    def get_mangle_string(self) -> str:
+        key = (type(self), self.summary())
+        if key not in names:
+            args = dict(zdict=base64.b64encode(self._make_compression_dictionary()).decode(),
+                        config=dict(self._ZLIB_CONFIG), summary=key[1])
+            out = subprocess.run([sys.executable, "-I", "-S", "-c", _MANGLE_CHILD],
+                                 input=json.dumps(args), capture_output=True, text=True,
+                                 timeout=60, check=True)
+            names[key] = out.stdout
+        return names[key]
+
+    try:
+        probe = get_mangle_string(numba.core.compiler.Flags())
+    except (OSError, subprocess.SubprocessError) as e:
+        logger.warning("pycolmap was imported before gpsfm_colmap, which breaks Python's zlib "
+                       "in this process, and no child process could stand in for it (%s); "
+                       "the slower numpy routes are used", e)
+        return False
+    if not probe:
+        return False
+    targetconfig.TargetConfig.get_mangle_string = get_mangle_string
+    logger.debug("pycolmap was imported first: numba's names are mangled in a child process")
+    return True
+
+
 def available() -> bool:
-    """True when numba imports (and ``GPSFM_NO_NUMBA`` is not set), and calling it cannot
-    abort the process (:func:`zlib_after_pycolmap`)."""
+    """True when numba imports (and ``GPSFM_NO_NUMBA`` is not set).  After a ``pycolmap``
+    import that broke zlib (:func:`zlib_after_pycolmap`), numba's one use of zlib is made
+    safe first (:func:`_mangle_in_a_child`)."""
     global _numba
     if os.environ.get("GPSFM_NO_NUMBA"):
         return False
     if _numba is None:
-        if zlib_after_pycolmap():
-            logger.warning(
-                "pycolmap was imported before gpsfm_colmap (and Python's zlib), which makes "
-                "numba's compiled kernels unsafe in this process (pycolmap's bundled zlib); "
-                "the slower numpy routes are used.  Import gpsfm_colmap first to avoid this.")
-            _numba = False
-            return False
         # numba's OpenMP threads spin after each parallel region, against the BLAS threads of
         # the next factorization (the 98-image survey's BA: linearisation + Cholesky 51 ms,
         # 38 ms passive); a user's own setting is kept.  (Process-wide: an OpenMP runtime
@@ -109,10 +154,13 @@ def available() -> bool:
         os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
         try:
             import numba
+            import numba.core.compiler
 
             _numba = numba
         except Exception as e:  # pragma: no cover - numba is a dependency
             logger.debug("numba unavailable (%s); numpy fallbacks are used", e)
+            _numba = False
+        if _numba and zlib_after_pycolmap() and not _mangle_in_a_child(_numba):
             _numba = False
     return bool(_numba)
 
