@@ -7,12 +7,13 @@ cli_outcomes.py (the command line run as a user runs it, and what it left behind
 from __future__ import annotations
 
 import hashlib
-import os
 import shutil
 import sqlite3
 from pathlib import Path
 
 import pytest
+
+from gpsfm_colmap.evaluation import shared_data
 
 REPO = Path(__file__).resolve().parents[1]
 STRECHA = ["fountain-P11", "Herz-Jesus-P8", "entry-P10"]
@@ -20,18 +21,8 @@ STRECHA = ["fountain-P11", "Herz-Jesus-P8", "entry-P10"]
 MAXID = 2147483647
 
 
-def _shared_data() -> Path:
-    """The shared data folder: ``$GPSFM_SHARED_DATA`` when set (the ``data`` folder itself, or the
-    ``shared`` folder that holds it), else ``../shared/data`` beside the repository."""
-    env = os.environ.get("GPSFM_SHARED_DATA")
-    if env:
-        p = Path(env).expanduser()
-        return p / "data" if (p / "data").is_dir() else p
-    return REPO.parent / "shared" / "data"
-
-
 #: The one path to the shared data; tests reach it through :func:`shared_path`.
-DATA = _shared_data()
+DATA = shared_data(REPO)
 
 
 def sha256(path: Path) -> str:

@@ -18,6 +18,20 @@ imported where they are used.
 
 from __future__ import annotations
 
+import os
+from pathlib import Path
+
 from .accuracy import compare_to_ground_truth, format_comparison
 
-__all__ = ["compare_to_ground_truth", "format_comparison"]
+__all__ = ["compare_to_ground_truth", "format_comparison", "shared_data"]
+
+
+def shared_data(repository: Path) -> Path:
+    """The shared data folder of the tests and benchmarks: ``$GPSFM_SHARED_DATA`` when set (the
+    ``data`` folder itself, or the ``shared`` folder that holds it), else ``shared/data``
+    beside the ``repository`` folder."""
+    env = os.environ.get("GPSFM_SHARED_DATA")
+    if env:
+        p = Path(env).expanduser()
+        return p / "data" if (p / "data").is_dir() else p
+    return Path(repository).parent / "shared" / "data"

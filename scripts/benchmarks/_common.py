@@ -22,9 +22,12 @@ import threading
 import time
 from pathlib import Path
 
-#: The repository, and the shared data beside it (``../shared/data``).
+from gpsfm_colmap.evaluation import shared_data
+
+#: The repository, and the shared data: ``$GPSFM_SHARED_DATA``, else ``../shared/data`` beside
+#: the repository (as the tests find it).
 REPO = Path(__file__).resolve().parents[2]
-SHARED_DATA = REPO.parent / "shared" / "data"
+SHARED_DATA = shared_data(REPO)
 
 #: The pycolmap mappers :func:`pycolmap_mapper` runs.
 PYCOLMAP_MAPPERS = ("incremental", "global")

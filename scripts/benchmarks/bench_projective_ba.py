@@ -231,7 +231,7 @@ def main(argv: list[str] | None = None) -> int:
         if (SHARED_DATA / "olsson" / f"{args.dataset}.mat").exists():
             run(olsson_problem(args.dataset), args.scipy_jac, not args.no_scipy)
         else:
-            print(f"(skipping {args.dataset}: ../shared/data/olsson not found)")
+            print(f"(skipping {args.dataset}: {SHARED_DATA / 'olsson'} not found)")
     return 0
 
 
