@@ -148,7 +148,11 @@ def test_report_has_every_figure(result, tmp_path):
     assert "Every image is in a model." in text
     verification = _section(text, "Verification")
     assert "Verification: <b>verified</b>" in verification
-    assert "Self-calibration: " + result.models[0].self_calibration.method in verification
+    from gpsfm_colmap.estimators.self_calibration import start_text
+
+    method = result.models[0].self_calibration.method
+    assert "refined from " + start_text(method) in verification
+    assert method not in verification  # in words, not its name (focal_grid:2588px)
     assert "No pair contradicts the model" in _caption(text, "view_graph.png")
     assert "0 of 28 pairs contradict the model" in _caption(text, "verification.png")
     # Written beside and renamed: no temporary folder is left behind.
@@ -215,8 +219,10 @@ def test_repaired_images_and_upgrade_candidates(result, tmp_path):
     row = re.search(rf"<tr><td class=\"l\">{re.escape(name)}</td>.*?</tr>", verification)
     assert row and "placed again by absolute pose" in row.group(0)
     assert "Before the repair (first check)" in verification
-    assert "linear_adq" in verification and "40 / 2400" in verification
-    assert re.search(r"focal_grid:1339px</td><td>2300 / 2400</td><td>96 %</td><td>chosen",
+    assert ("the linear estimate of the absolute dual quadric" in verification
+            and "40 / 2400" in verification)
+    assert re.search(r"a focal-length guess of 1339 px</td><td>2300 / 2400</td><td>96 %</td>"
+                     r"<td>chosen",
                      verification)
     assert "<b>not reliable</b>" in verification
     _assert_png(out.parent / "verification.png")
@@ -369,3 +375,29 @@ def test_the_package_exports_what_callers_use():
                                               "efns", "verification"]
     assert report.write_report.__module__ == "gpsfm_colmap.report.html"
     assert report.log_summary.__module__ == "gpsfm_colmap.report.summary"
+
+
+def test_the_summary_gives_one_focal_length_a_camera():
+    """Equal focal lengths of two cameras are two entries (as in the report's table), sorted;
+    past a dozen cameras their range and median."""
+    from gpsfm_colmap.report.summary import focal_lengths_text
+
+    assert focal_lengths_text([1000.04]) == "focal length 1000.0 px"
+    assert focal_lengths_text([1200.0, 1000.0, 1200.0]) == \
+        "focal lengths 1000.0, 1200.0, 1200.0 px (3 cameras)"
+    many = [1000.0 + k for k in range(13)]
+    assert focal_lengths_text(many) == \
+        "focal lengths 1000.0-1012.0 px, median 1006.0 px (13 cameras)"
+
+
+def test_a_few_gross_errors_do_not_squash_the_histogram():
+    """1 % of the observations 300 px off (outliers the projective BA's loss ignores): the x
+    axis still shows the inliers' spread, the outliers in its last bin."""
+    from gpsfm_colmap.report.figures import histogram_top
+
+    rng = np.random.default_rng(0)
+    err = np.abs(rng.normal(0.0, 0.5, 10_000))
+    assert histogram_top(err) == pytest.approx(np.percentile(err, 99.5))  # no outliers: as before
+    err[:100] = 300.0
+    top = histogram_top(err)
+    assert 1.0 < top < 10.0 and np.mean(err <= top) > 0.98

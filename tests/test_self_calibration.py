@@ -380,10 +380,10 @@ def test_batched_jacobian_is_scipys_forward_difference(per_image, monkeypatch):
 
 
 def test_self_calibration_log_names_every_camera():
-    from gpsfm_colmap.estimators.self_calibration import _focal_text, _start_text
+    from gpsfm_colmap.estimators.self_calibration import _focal_text, start_text
 
     assert _focal_text(np.array([1280.84])) == "focal length 1280.8 px (one camera)"
     text = _focal_text(np.array([1000.0, 1100.0, np.nan, 1200.0]))
     assert text == "focal length per camera (3 cameras): 1000.0, 1100.0, 1200.0 px"
     assert "10 cameras" in _focal_text(np.linspace(800, 1900, 10))
-    assert _start_text("focal_grid:1339px") == "a focal-length guess of 1339 px"
+    assert start_text("focal_grid:1339px") == "a focal-length guess of 1339 px"

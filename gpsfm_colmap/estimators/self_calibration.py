@@ -437,10 +437,12 @@ def _focal_text(focal: np.ndarray) -> str:
             f"{f.min():.1f} to {f.max():.1f} px")
 
 
-def _start_text(name: str) -> str:
+def start_text(name: str) -> str:
     """The start value a refinement began from, in words (``linear_adq``, ``focal_grid:Npx``)."""
     if name.startswith("focal_grid:"):
         return "a focal-length guess of " + name.split(":", 1)[1].replace("px", " px")
+    if name.startswith("fixed_focal:"):
+        return "a fixed focal length of " + name.split(":", 1)[1].replace("px", " px")
     if name.startswith("linear"):
         return "the linear estimate of the absolute dual quadric"
     return name
@@ -695,7 +697,7 @@ def _judge(info: dict, focal: np.ndarray, frac: float, reflected: bool, name: st
                 " (after mirroring the upgrade: its sign is arbitrary, this is expected)"
                 if reflected else "", info["residual_rms"],
                 "consistent: at most" if info["residual_rms"] <= opt.max_residual_rms else
-                "inconsistent: above", opt.max_residual_rms, _start_text(name))
+                "inconsistent: above", opt.max_residual_rms, start_text(name))
     info["reference_image_index"] = ref
     info["ok"] = bool(info["residual_rms"] <= opt.max_residual_rms
                       and frac >= opt.min_cheirality)

@@ -264,19 +264,29 @@ def plot_reprojection_errors(result: MapperResult, Figure: Any, path: Path) -> s
             ax.text(0.5, 0.5, "no data", ha="center", va="center", transform=ax.transAxes)
             parts.append(f"{name}: no data")
             continue
-        top = float(np.percentile(err, 99.5))
-        top = top if top > 0 else 1.0
+        top = histogram_top(err)
         ax.hist(np.clip(err, 0, top), bins=60, range=(0, top), color="tab:blue", alpha=0.8)
         mean, med = float(err.mean()), float(np.median(err))
         ax.axvline(mean, color="k", ls="--", lw=1, label=f"mean {mean:.3f} px")
         ax.axvline(med, color="tab:red", ls=":", lw=1, label=f"median {med:.3f} px")
         ax.legend(fontsize=8)
-        parts.append(f"{name}: {err.size} observations, mean {mean:.3f} px, median {med:.3f} px")
+        beyond = int(np.sum(err > top))
+        parts.append(f"{name}: {err.size} observations, mean {mean:.3f} px, median {med:.3f} px"
+                     + (f", {beyond} beyond {top:.3g} px (in the last bin)" if beyond else ""))
     fig.savefig(path)
     return ("Reprojection error per observation, all models together (the x axis stops at the "
-            "99.5th percentile; larger errors are in the last bin; these means are over "
-            "observations, COLMAP's mean reprojection error in the table is over points): "
+            "99.5th percentile, or at 10 times the 90th where a few gross errors lie far "
+            "beyond; larger errors are in the last bin; these means are over observations, "
+            "COLMAP's mean reprojection error in the table is over points): "
             + "; ".join(parts) + ".")
+
+
+def histogram_top(err: np.ndarray) -> float:
+    """Where a histogram of errors ``err`` (k,) ≥ 0 stops: the 99.5th percentile, but no
+    farther than 10 times the 90th (a few gross errors, such as the projective BA's outliers
+    under its redescending loss, would otherwise put every inlier in the first bin)."""
+    top = min(float(np.percentile(err, 99.5)), 10.0 * float(np.percentile(err, 90)))
+    return top if top > 0 else 1.0
 
 
 # ---------------------------------------------------------------------------------------------

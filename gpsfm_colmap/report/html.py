@@ -18,6 +18,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from ..errors import UserError
+from ..estimators.self_calibration import start_text
 from ..io.model_writer import folder_mode, publish_folder
 from ..log import logger
 from ..scene.camera import mean_focal_length
@@ -212,7 +213,8 @@ def _verification_html(result: MapperResult, k: int, m: ModelResult) -> list[str
 
     up = m.upgrade
     if up is not None and len(up.candidates) > 1:
-        rows = [[str(j), _e(c.method + (" (largest consistent block)" if c.block else "")),
+        rows = [[str(j), _e(start_text(c.method) + (" (largest consistent block)" if c.block
+                                                     else "")),
                  f"{c.explained} / {c.core_observations}",
                  _pct(c.explained / max(c.core_observations, 1)),
                  "chosen" if j == up.chosen else ""]
@@ -233,11 +235,13 @@ def _verification_html(result: MapperResult, k: int, m: ModelResult) -> list[str
     if sc is None:
         return out
     focal = ", ".join(f"{float(f):.1f}" for f in np.atleast_1d(sc.focal))
-    out.append(f"<p>Self-calibration: {_e(sc.method or 'unnamed')}, "
-               + ("reliable" if sc.reliable else
+    out.append("<p>Self-calibration (the metric upgrade of the projective cameras, before any "
+               f"bundle adjustment): refined from {_e(start_text(sc.method or 'unnamed'))}; "
+               + ("its calibration constraints fit" if sc.reliable else
                   "<b>not reliable</b> (its calibration constraints did not fit, or points lay "
                   "behind the cameras)")
-               + f"; focal length(s) {_e(focal)} px"
+               + f"; focal length per database camera, in camera order, {_e(focal)} px (the "
+               "table above has the refined ones)"
                + (f"; {len(sc.alternatives)} alternative upgrade(s)" if sc.alternatives else "")
                + ".</p>")
     return out

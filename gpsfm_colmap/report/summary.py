@@ -14,6 +14,18 @@ if TYPE_CHECKING:  # (the results import no report)
     from ..controllers.results import MapperResult
 
 
+def focal_lengths_text(focals: list[float], most: int = 12) -> str:
+    """The focal lengths of a model's cameras, one per camera (sorted, as the report's table
+    lists them; equal values are not merged): all of them up to ``most`` cameras, else their
+    range and median."""
+    f = sorted(float(x) for x in focals)
+    if len(f) <= most:
+        return (f"focal length{'s' if len(f) > 1 else ''} {', '.join(f'{x:.1f}' for x in f)} px"
+                + (f" ({len(f)} cameras)" if len(f) > 1 else ""))
+    return (f"focal lengths {f[0]:.1f}-{f[-1]:.1f} px, median {float(np.median(f)):.1f} px "
+            f"({len(f)} cameras)")
+
+
 def log_summary(result: MapperResult, write_unverified: bool = False) -> None:
     """COLMAP-style summary: per model, per stage, and the images that were not placed."""
     n_images = len(result.data.images)
@@ -22,7 +34,7 @@ def log_summary(result: MapperResult, write_unverified: bool = False) -> None:
     k = 0
     for m in result.models:
         rec = m.reconstruction
-        focals = sorted({round(mean_focal_length(c), 1) for c in rec.cameras.values()})
+        focals = focal_lengths_text([mean_focal_length(c) for c in rec.cameras.values()])
         if m.written and (m.verified or write_unverified):
             label = f"model {k}"
             k += 1
@@ -73,7 +85,7 @@ def log_summary(result: MapperResult, write_unverified: bool = False) -> None:
             f"{rec.num_points3D()} points, {rec.compute_num_observations()} observations, "
             f"mean track length {rec.compute_mean_track_length():.2f}, "
             f"mean reprojection error {rec.compute_mean_reprojection_error():.3f} px, "
-            f"focal length(s) {', '.join(f'{f:g}' for f in focals)} px; {status}"
+            f"{focals}; {status}"
         )
     if not result.models:
         lines.append("  no model")
