@@ -467,3 +467,14 @@ def test_a_freeing_decision_reaches_later_clusters_from_their_upgrade_choice(tmp
     # and the merged model too
     assert len(in_refinement) == K + 1
     assert all(free and ids == (1,) for free, ids in in_refinement), in_refinement
+
+
+def test_the_time_per_stage_adds_up_to_the_run(partitioned_run):
+    """Wall-clock stages that add up to the run's total; the stages inside the clusters (CPU
+    side by side on the workers) are shown apart, not added in."""
+    result, _ = partitioned_run
+    times = dict(result.times)
+    total = times.pop("total")
+    assert sum(times.values()) == pytest.approx(total, abs=0.01)
+    assert "clusters" in times and "projective reconstruction" not in times
+    assert result.cluster_times["projective reconstruction"] > 0
