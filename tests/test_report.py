@@ -401,3 +401,36 @@ def test_a_few_gross_errors_do_not_squash_the_histogram():
     err[:100] = 300.0
     top = histogram_top(err)
     assert 1.0 < top < 10.0 and np.mean(err <= top) > 0.98
+
+
+def test_admm_at_its_cap_is_said_and_explained(demo_db, tmp_path, monkeypatch, caplog):
+    """ADMM that stops at its iteration cap is said at INFO level (not only at DEBUG), and the
+    report's figure says so and how to read it, rather than looking like a failure; a run
+    whose ADMM converged says neither."""
+    import dataclasses
+    import logging
+
+    from gpsfm_colmap.controllers.projective import ProjectiveOptions
+
+    _only(monkeypatch, "admm")
+    o = MapperOptions()
+    capped = dataclasses.replace(o, projective=dataclasses.replace(
+        o.projective, admm=dataclasses.replace(o.projective.admm, max_iterations=25)))
+    with caplog.at_level(logging.INFO, logger="gpsfm_colmap"):
+        result = run_mapper(demo_db, capped)
+    assert "ADMM stopped at its 25-iteration cap" in caplog.text
+    assert not result.models[0].projective.admm_converged
+    report.write_report(result, tmp_path / "capped")
+    caption = _caption((tmp_path / "capped" / "report.html").read_text(encoding="utf-8"),
+                       "admm_convergence.png")
+    assert "(stopped at the iteration cap)" in caption and "is not a failure" in caption
+    caplog.clear()
+    with caplog.at_level(logging.INFO, logger="gpsfm_colmap"):
+        result = run_mapper(demo_db)
+    assert result.models[0].projective.admm_converged
+    assert "ADMM stopped" not in caplog.text
+    report.write_report(result, tmp_path / "converged")
+    caption = _caption((tmp_path / "converged" / "report.html").read_text(encoding="utf-8"),
+                       "admm_convergence.png")
+    assert "iteration cap" not in caption
+    assert ProjectiveOptions().admm.max_iterations == 1000

@@ -129,6 +129,9 @@ class ProjectiveResult:
     track_ok: np.ndarray = field(default_factory=lambda: np.zeros(0, bool))
     normalization: np.ndarray = field(default_factory=lambda: np.zeros((0, 3, 3)))
     admm_iterations: int = 0
+    #: ADMM met its tolerances (False: it stopped at its iteration cap, the triplets not
+    #: exactly rank 6; the cameras come from their rank-6 projection all the same).
+    admm_converged: bool = True
     ba_initial_cost: float = float("nan")
     ba_final_cost: float = float("nan")
     ba_iterations: int = 0
@@ -252,13 +255,14 @@ def _admm_cameras(F_n: NViewMatrix, cover, n_views: int, opt: ProjectiveOptions,
     hist: dict[str, list[float]] = {"iteration": [], "primal": [], "dual": [],
                                     "sigma_iteration": [], "sigma_ratio": []}
     sig = np.zeros(m)
-    admm_iters = 0
+    admm_iters, converged = 0, True
     if m:
         with timer("admm"):
             all_edges = F_n.triplet_edges(triplets)                    # (m, 3) into F_n
             used, local = np.unique(all_edges, return_inverse=True)
             res = admm_rank6(F_n.blocks[used], local.reshape(m, 3), opt.admm)
             hist, sig, admm_iters = res.history, res.sigma_ratio, res.iterations
+            converged = res.converged
         with timer("cameras"):
             P_trip, ok_trip = cameras_from_nview(res.T)                # (m, 3, 3, 4)
             P_n, placed = register_triplets(triplets, P_trip, cover.adjacency, cover.score,
@@ -266,7 +270,7 @@ def _admm_cameras(F_n: NViewMatrix, cover, n_views: int, opt: ProjectiveOptions,
             for t in np.flatnonzero(~ok_trip):
                 logger.warning("triplet %s has no valid cameras (inertia / singular V_i)",
                                triplets[t].tolist())
-    return P_n, hist, sig, admm_iters
+    return P_n, hist, sig, admm_iters, converged
 
 
 def _ba_frame(N_reg: np.ndarray, P_reg: np.ndarray, oxy: np.ndarray, ov: np.ndarray,
@@ -496,7 +500,7 @@ def projective_reconstruction(F_hat: dict[tuple[int, int], np.ndarray],
                                     observations=(obs_view, obs_track, xy_n,
                                                   px_scale[obs_view]))
     unplaced = _unplaced_by_cover(cover, n_views)
-    P_n, hist, sig, admm_iters = _admm_cameras(F_n, cover, n_views, opt, timer)
+    P_n, hist, sig, admm_iters, admm_converged = _admm_cameras(F_n, cover, n_views, opt, timer)
     registered = np.isfinite(P_n).all(axis=(1, 2))
     for v in np.flatnonzero(~registered):
         unplaced.setdefault(int(v), "its triplets gave no valid cameras")
@@ -527,6 +531,7 @@ def projective_reconstruction(F_hat: dict[tuple[int, int], np.ndarray],
         unplaced=unplaced, admm_history=hist, times=times, triplet_score=cover.score,
         triplet_collinearity=cover.collinearity, triplet_consistency=cover.consistency,
         triplet_sigma_ratio=sig, track_ok=track_ok, normalization=N, admm_iterations=admm_iters,
+        admm_converged=admm_converged,
         ba_initial_cost=float(getattr(ba_info, "initial_cost", np.nan)),
         ba_final_cost=float(getattr(ba_info, "final_cost", np.nan)),
         ba_stages=ba_stages, repaired=repaired,

@@ -189,6 +189,10 @@ def admm_rank6(F_hat: np.ndarray, edges: np.ndarray, options: ADMMOptions | None
         hist["sigma_ratio"].append(float(ratio.mean()))
     logger.debug("ADMM: %d iterations, mean σ7/σ6 %.2e, primal %.2e, dual %.2e", it,
                  ratio.mean() if m else 0.0, primal, dual)
+    if m and not converged:  # (not a failure: what the projective BA is for)
+        logger.info("ADMM stopped at its %d-iteration cap with the triplets' mean σ7/σ6 at "
+                    "%.1e (not exactly rank 6); the cameras come from their rank-6 projection "
+                    "and the projective BA refines them", it, float(ratio.mean()))
     return ADMMResult(F, T, B, ratio, hist, it, converged)
 
 

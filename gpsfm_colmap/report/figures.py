@@ -104,7 +104,7 @@ def plot_admm_convergence(result: MapperResult, Figure: Any, path: Path) -> str:
             primal = np.asarray(hist["primal"], float)
             dual = np.asarray(hist["dual"], float)
             it = np.asarray(hist["iteration"], float)
-            curves.append((k, it_sigma, sigma, it, primal, dual))
+            curves.append((k, it_sigma, sigma, it, primal, dual, proj.admm_converged))
     if not curves:
         raise FigureSkipped("no model has an ADMM history (no triplet was optimised)")
 
@@ -116,7 +116,7 @@ def plot_admm_convergence(result: MapperResult, Figure: Any, path: Path) -> str:
     fig = _new_figure(Figure, (10, 4))
     ax1, ax2 = fig.subplots(1, 2)
     finals = []
-    for k, it_sigma, sigma, it, primal, dual in curves:
+    for k, it_sigma, sigma, it, primal, dual, converged in curves:
         colour = _MODEL_COLOURS[k % len(_MODEL_COLOURS)]
         ax1.semilogy(it_sigma, positive(sigma), color=colour, marker=".", ms=3,
                      label=f"model {k}")
@@ -126,7 +126,8 @@ def plot_admm_convergence(result: MapperResult, Figure: Any, path: Path) -> str:
         if dual.size:
             ax2.semilogy(it[: dual.size], positive(dual), color=colour, ls="--",
                          label=f"dual, model {k}")
-        finals.append(f"model {k}: {float(sigma[-1]):.1e} after {int(it_sigma[-1])} iterations")
+        finals.append(f"model {k}: {float(sigma[-1]):.1e} after {int(it_sigma[-1])} iterations"
+                      + ("" if converged else " (stopped at the iteration cap)"))
     ax1.set(xlabel="ADMM iteration", ylabel="mean σ7/σ6 over triplets",
             title="rank-6 constraint (paper Fig. 2)")
     ax2.set(xlabel="ADMM iteration", ylabel="relative residual", title="primal / dual residuals")
@@ -134,9 +135,15 @@ def plot_admm_convergence(result: MapperResult, Figure: Any, path: Path) -> str:
         ax.grid(True, which="both", alpha=0.3)
         ax.legend(fontsize=8)
     fig.savefig(path)
-    return ("Mean σ7/σ6 of the triplet matrices F_τ(k) per ADMM iteration (left; it falls "
-            "towards machine precision when every triplet is rank 6) and the relative primal "
-            "and dual residuals (right). Final σ7/σ6: " + "; ".join(finals) + ".")
+    capped = not all(c[-1] for c in curves)
+    return ("Mean σ7/σ6 of the triplet matrices F_τ(k) per ADMM iteration (left; 0 when every "
+            "triplet is exactly rank 6: on the Strecha scenes it ends between 1e-10 and 1e-8) "
+            "and the relative primal and dual residuals (right). Final σ7/σ6: "
+            + "; ".join(finals) + "."
+            + (" ADMM stopping at its iteration cap is not a failure by itself: the cameras "
+               "come from the rank-6 projection of the triplets, and the projective BA refines "
+               "them; its reprojection error (figure c) tells whether they fit." if capped
+               else ""))
 
 
 # ---------------------------------------------------------------------------------------------
