@@ -452,24 +452,46 @@ def test_compiled_linearization_matches_numpy_in_chunks(monkeypatch):
 
 
 def test_a_first_compile_is_announced(tmp_path, monkeypatch, caplog):
-    """The first run after installing compiles the kernels (up to a minute): said, not silent;
-    a kernel in numba's cache is not announced."""
+    """The first run after installing compiles the kernels (up to a minute or two): said, not
+    silent, and said once a process (the other submodules' compiles at DEBUG); a kernel in
+    numba's cache is not announced."""
     import logging
 
     from gpsfm_colmap.estimators import kernels
 
     monkeypatch.setenv("NUMBA_CACHE_DIR", str(tmp_path))
+    monkeypatch.setattr(kernels, "_announced", [])
     with caplog.at_level(logging.INFO, logger="gpsfm_colmap"):
         kernels._announce_compile(["no_such.kernel"], "a kernel")
-    assert "compiling a kernel with numba" in caplog.text
+    assert caplog.text.count("compiling a kernel with numba") == 1
     caplog.clear()
     (tmp_path / "no_such.kernel-1.py311.nbi").write_bytes(b"")
-    with caplog.at_level(logging.INFO, logger="gpsfm_colmap"):
+    with caplog.at_level(logging.DEBUG, logger="gpsfm_colmap"):
         kernels._announce_compile(["no_such.kernel"], "a kernel")
     assert "compiling" not in caplog.text
     with caplog.at_level(logging.INFO, logger="gpsfm_colmap"):   # one of two not cached
-        kernels._announce_compile(["no_such.kernel", "no_such.other"], "a kernel")
-    assert "compiling a kernel with numba" in caplog.text
+        kernels._announce_compile(["no_such.kernel", "no_such.other"], "another kernel")
+    assert "compiling" not in caplog.text  # (announced once already)
+    with caplog.at_level(logging.DEBUG, logger="gpsfm_colmap"):
+        kernels._announce_compile(["no_such.kernel", "no_such.other"], "another kernel")
+    assert "compiling another kernel with numba" in caplog.text
+
+
+def test_compile_time_is_measured_apart():
+    """What numba spends compiling (not loading from its cache) is counted, so that a first
+    run's summary and the demo report it apart from the mapper's own time."""
+    from gpsfm_colmap.estimators import kernels
+
+    if not kernels.available():
+        pytest.skip("numba is not installed (or GPSFM_NO_NUMBA is set)")
+    import numba
+
+    before = kernels.compile_seconds()
+    f = numba.njit(lambda x: x * 3.0 - 1.0)  # (not cached: compiled now)
+    assert f(2.0) == 5.0
+    spent = kernels.compile_seconds() - before
+    assert 0.0 < spent < 60.0
+    assert f(4.0) == 11.0 and kernels.compile_seconds() - before == spent  # compiled once
 
 
 @pytest.mark.parametrize("first", ["gpsfm_colmap", "pycolmap"])

@@ -57,6 +57,7 @@ def make_demo_database(path: Path, num_images: int = 24, seed: int = 0,
 
 def run_demo(output_path: str | None = None, num_images: int = 24, seed: int = 0) -> dict:
     """Make the scene, run the mapper, print its accuracy; returns the accuracy dict."""
+    from ..estimators.kernels import compile_seconds
     from .mapper import MapperOptions, reconstruct
 
     tmp = None
@@ -72,16 +73,20 @@ def run_demo(output_path: str | None = None, num_images: int = 24, seed: int = 0
             db_path.unlink()
         logger.info("synthesising %d images into %s", num_images, db_path)
         truth = make_demo_database(db_path, num_images=num_images, seed=seed)
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), compile_seconds()
         models = reconstruct(db_path, output_path=out / "sparse",
                              options=MapperOptions(seed=seed, overwrite=True))
-        seconds = time.perf_counter() - t0
+        # (a first run after installing compiles numba's kernels: not the mapper's time)
+        compiling = compile_seconds() - c0
+        seconds = time.perf_counter() - t0 - compiling
         if not models:
             print("demo: no model was reconstructed")
             return {}
         acc = compare_to_ground_truth(models[0], truth, num_images=num_images)
-        acc["seconds"] = seconds
-        print(f"demo: {format_comparison(acc)}, time {seconds:.2f} s")
+        acc["seconds"], acc["compile_seconds"] = seconds, compiling
+        print(f"demo: {format_comparison(acc)}, time {seconds:.2f} s"
+              + (f" (and {compiling:.1f} s compiling numba's kernels, once after installing)"
+                 if compiling >= 0.5 else ""))
         print(f"demo: true focal 1280 px, database guess {1.2 * 1024:g} px (no prior); "
               f"model written to {out / 'sparse' / '0'}" + (" (temporary)" if tmp else ""))
         return acc

@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 from ..errors import UnverifiedModelError, UserError
+from ..estimators.kernels import compile_seconds
 from ..io.database import check_database_path, write_sanitized_copy
 from ..io.model_writer import colour_points, prepare_output_path, write_models
 from ..log import StageTimer, logger, progress, quiet_pycolmap
@@ -53,7 +54,7 @@ def run_mapper(
     options = options or MapperOptions()
     options.validate()
     with quiet_pycolmap():
-        t_start = time.perf_counter()
+        t_start, compiled = time.perf_counter(), compile_seconds()
         plan = RunPlan.resolve(options)                                 # 0. the run's plan
         seed_pycolmap(plan.options.seed)
         options = plan.options
@@ -102,7 +103,8 @@ def run_mapper(
             times["other"] = other
         times["total"] = total
         return MapperResult(models, unplaced, times, data, front.efns, front.cleaning,
-                            cluster_times=dict(cluster_timer.times))
+                            cluster_times=dict(cluster_timer.times),
+                            compile_seconds=compile_seconds() - compiled)
 
 
 def reconstruct(

@@ -107,3 +107,6 @@ class MapperResult:
     #: clusters wherever they ran (CPU side by side; part of the "clusters" stage of
     #: ``times``).
     cluster_times: dict[str, float] = field(default_factory=dict)
+    #: Seconds of ``times`` this process spent compiling numba's kernels (a first run after
+    #: installing; 0 when they came from numba's cache).
+    compile_seconds: float = 0.0

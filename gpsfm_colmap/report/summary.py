@@ -91,6 +91,9 @@ def log_summary(result: MapperResult, write_unverified: bool = False) -> None:
         lines.append("  no model")
     lines.append("  time per stage: " + ", ".join(
         f"{k} {v:.2f} s" for k, v in result.times.items()))
+    if result.compile_seconds >= 0.5:
+        lines.append(f"  of which compiling numba's kernels: {result.compile_seconds:.1f} s (once "
+                     "after installing; later runs load them from numba's cache)")
     if result.cluster_times:  # inside the "clusters" stage, summed over the processes
         lines.append("  inside the clusters (seconds summed over the clusters, side by side "
                      "on the workers): " + ", ".join(

@@ -51,6 +51,8 @@ from __future__ import annotations
 
 import importlib
 import os
+import threading
+import time
 
 import numpy as np
 
@@ -59,7 +61,7 @@ from ...log import logger
 __all__ = ["available", "zlib_after_pycolmap", "set_num_threads", "get_num_threads",
            "camera_pair_blocks", "linearize_blocks", "schur_reduce", "schur_back_substitute",
            "triplet_admm", "rank6_step", "efns_prepare", "efns_outputs", "efns_solve",
-           "efns_fields"]
+           "efns_fields", "compile_seconds"]
 
 _numba = None
 #: The compiled submodules imported so far (name -> module), and what a first compile of each
@@ -162,25 +164,40 @@ def available() -> bool:
             _numba = False
         if _numba and zlib_after_pycolmap() and not _mangle_in_a_child(_numba):
             _numba = False
+        if _numba:
+            _listen_to_compiles(_numba)
     return bool(_numba)
 
 
 def _announce_compile(stems, what: str) -> None:
-    """Say so when numba is about to compile ``what`` rather than load it from its on-disk
-    cache: the first run after installing spends up to a minute there, which a user would
-    otherwise take for a hang.  ``stems``: the compiled functions as ``submodule.function``
-    (numba's index file of one is ``submodule.function-LINE.pyXY.nbi``); announced when one
-    of them has none.  (A guess of numba's own cache locator — ``NUMBA_CACHE_DIR``, else this
-    package's ``__pycache__`` — used for this one log line only.)"""
+    """Say so, once a process, when numba is about to compile ``what`` rather than load it from
+    its on-disk cache: the first run after installing spends up to a minute there, which a
+    user would otherwise take for a hang.  ``stems``: the compiled functions as
+    ``submodule.function`` (numba's index file of one is ``submodule.function-LINE.pyXY.nbi``);
+    announced when one of them has none.  (A guess of numba's own cache locator —
+    ``NUMBA_CACHE_DIR``, else this package's ``__pycache__`` — used for this one log line
+    only; :func:`compile_seconds` measures what it cost.)"""
     from pathlib import Path
 
     # (with NUMBA_CACHE_DIR set, numba caches there and only there)
     user = os.environ.get("NUMBA_CACHE_DIR")
     dirs = [d for d in ([Path(user)] if user else [Path(__file__).parent / "__pycache__"])
             if d.is_dir()]
-    if not all(any(any(d.rglob(f"{stem}-*.nbi")) for d in dirs) for stem in stems):
-        logger.info("compiling %s with numba (once after installing, up to a minute; later "
-                    "runs load them from numba's cache)", what)
+    if all(any(any(d.rglob(f"{stem}-*.nbi")) for d in dirs) for stem in stems):
+        return
+    if _announced:
+        logger.debug("compiling %s with numba", what)
+        return
+    _announced.append(what)
+    logger.info("compiling %s with numba (once after installing: up to a minute or two for "
+                "all of the kernels; later runs load them from numba's cache)", what)
+
+
+#: What was announced (the first compile of a process is; the others go to DEBUG).
+_announced: list[str] = []
+#: One submodule imported (and its compile announced) at a time: the view-graph cleaning
+#: calls the ADMM kernels from several threads at once.
+_modules_lock = threading.Lock()
 
 
 def _module(name: str):
@@ -189,10 +206,58 @@ def _module(name: str):
     announced."""
     mod = _modules.get(name)
     if mod is None:
-        mod = importlib.import_module(f"{__name__}.{name}")
-        _announce_compile([f"{name}.{f}" for f in mod.__all__], _WHAT[name])
-        _modules[name] = mod
+        with _modules_lock:
+            mod = _modules.get(name)
+            if mod is None:
+                mod = importlib.import_module(f"{__name__}.{name}")
+                _announce_compile([f"{name}.{f}" for f in mod.__all__], _WHAT[name])
+                _modules[name] = mod
     return mod
+
+
+class _CompileTimer:
+    """numba's "numba:compile" events (a dispatcher compiling, not loading from the cache),
+    timed from the outermost start to its end (a kernel's compile compiles its callees
+    inside it; numba compiles one at a time, under its compiler lock)."""
+
+    def __init__(self) -> None:
+        self.seconds = 0.0
+        self._depth = 0
+        self._t0 = 0.0
+
+    def on_start(self, event) -> None:
+        if self._depth == 0:
+            self._t0 = time.perf_counter()
+        self._depth += 1
+
+    def on_end(self, event) -> None:
+        self._depth -= 1
+        if self._depth == 0:
+            self.seconds += time.perf_counter() - self._t0
+
+
+
+_compile_timer = _CompileTimer()
+
+
+def compile_seconds() -> float:
+    """Seconds this process has spent compiling kernels with numba (0 when every kernel came
+    from numba's cache, or numba is not used): a first run after installing reports it apart
+    from the stages' times."""
+    return _compile_timer.seconds
+
+
+def _listen_to_compiles(numba) -> None:
+    from numba.core import event
+
+    class Listener(event.Listener):
+        def on_start(self, e):
+            _compile_timer.on_start(e)
+
+        def on_end(self, e):
+            _compile_timer.on_end(e)
+
+    event.register("numba:compile", Listener())
 
 
 def set_num_threads(n: int) -> int:
