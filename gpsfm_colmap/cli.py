@@ -245,6 +245,9 @@ _CLI_OPTIONS: list[tuple[str, str, str]] = [
     ("cluster_timeout_s", "cluster_timeout_s",
      "a cluster whose worker has not answered within this many seconds is given up "
      "(0: no limit)"),
+    ("scheduler_address", "scheduler_address",
+     "run a partitioned component's clusters on this Dask scheduler (tcp://HOST:PORT) "
+     "instead of worker processes here"),
 ]
 
 

@@ -33,6 +33,10 @@ class ClusterJob:
     n_clusters: int
     threads: int = 1  #: threads of each worker (numba, BLAS, Ceres)
     log_level: int = logging.INFO
+    #: The component's private database (io.database.write_sanitized_copy of its part of the
+    #: data) as the file's bytes, for workers that cannot read this machine's disk (None: they
+    #: copy ``inputs.database_copy``).
+    database: bytes | None = None
 
 
 @dataclass

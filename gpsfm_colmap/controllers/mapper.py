@@ -80,6 +80,8 @@ def run_mapper(
                         m = reconstruct_partitioned(inputs, graph, plan, timer, cluster_timer)
                     else:
                         m = reconstruct_component(inputs, graph, plan, timer)
+                except UserError:  # (e.g. an unreachable Dask scheduler): the user's to fix
+                    raise
                 except Exception as e:  # one component's failure must not cost the others
                     logger.warning("%s (%d images) failed: %s: %s; no model for it", label,
                                    comp.size, type(e).__name__, e,

@@ -160,6 +160,12 @@ class MapperOptions:
     #: ``--leaf_max_num_images``.  The first cluster, which runs in this process, has no limit.
     #: 0: no limit.
     cluster_timeout_s: float = 600.0
+    #: A running Dask scheduler (``tcp://HOST:PORT``: ``dask scheduler`` with ``dask worker``s,
+    #: dask-jobqueue, Kubernetes) that runs the clusters after the first instead of worker
+    #: processes here (controllers.cluster_dask; each cluster one at a time on a worker, with
+    #: one thread).  Nothing of this machine's disk is read there: the component's data
+    #: travels with the job.  Empty: worker processes on this machine (``cluster_workers``).
+    scheduler_address: str = ""
 
     def validate(self) -> None:
         """Raises UserError naming the first invalid option (each stage's own checks, then
@@ -178,6 +184,8 @@ class MapperOptions:
             (0 < self.suspect_weight <= 1, "suspect_weight must be in (0, 1]"),
             (0 < self.planar_weight <= 1, "planar_weight must be in (0, 1]"),
             (self.cluster_timeout_s >= 0, "cluster_timeout_s must be 0 (no limit) or more"),
+            (not self.scheduler_address or "://" in self.scheduler_address,
+             "scheduler_address must be a Dask scheduler's address, such as tcp://HOST:8786"),
             (self.verification.max_epipolar_error_px > 0,
              "verify_max_epipolar_error must be positive"),
             (not self.metric_ba.validate(), self.metric_ba.validate()),

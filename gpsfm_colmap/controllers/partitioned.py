@@ -16,11 +16,15 @@ from __future__ import annotations
 import dataclasses
 import logging
 import pickle
+import tempfile
+from pathlib import Path
 
 import numpy as np
 
+from ..errors import UserError
 from ..estimators.cluster_merge import merge_clusters
 from ..estimators.kernels import set_num_threads
+from ..io.database import write_sanitized_copy
 from ..log import StageTimer, logger, progress
 from ..processors.partition import Cluster, partition_view_graph
 from ..scene.view_graph import ViewGraph
@@ -137,6 +141,21 @@ def open_executor(n_clusters: int, inputs: ComponentInputs, graph: ViewGraph,
     """Workers for clusters 2, 3, ... (started now: their start-up overlaps the first
     cluster), or None: the clusters run one after the other here."""
     options = plan.options
+    if options.scheduler_address and n_clusters > 1:
+        from .cluster_dask import DaskExecutor
+
+        part = component_inputs(inputs, graph)
+        database = None
+        if inputs.database_copy is not None:  # the component's own, to travel with the job
+            with tempfile.TemporaryDirectory(prefix="gpsfm_component_") as d:
+                database = write_sanitized_copy(part.data, Path(d) / "db.db").read_bytes()
+        try:  # (one thread a cluster: a Dask cluster grows by its workers)
+            return DaskExecutor(options.scheduler_address, ClusterJob(
+                part, graph, options, n_clusters, threads=1,
+                log_level=logger.getEffectiveLevel(), database=database))
+        except OSError as e:
+            raise UserError(f"{e}; check --scheduler_address, or leave it out to run the "
+                            "clusters on this machine.") from None
     workers = min(options.num_threads if options.cluster_workers <= 0
                   else options.cluster_workers, n_clusters - 1)
     if workers <= 1:

@@ -1,0 +1,68 @@
+"""A Dask worker's side of controllers.cluster_dask: one cluster of a partitioned component
+from the job scattered to the worker, its database written there from the job's data."""
+
+from __future__ import annotations
+
+import dataclasses
+import pickle
+import tempfile
+import threading
+from pathlib import Path
+from typing import Any
+
+from ..estimators.metric_ba import PrincipalPointTest
+from ..log import StageTimer, quiet_pycolmap
+from .cluster_dask import ABANDONED, model_to_bytes
+from .cluster_executor import ClusterJob, ClusterTask
+from .partitioned import reconstruct_cluster
+from .plan import RunPlan
+
+#: One cluster at a time in a worker process (the seed and numba's thread pool are the
+#: process's), whatever the worker's thread count.
+_worker_lock = threading.Lock()
+#: job id -> the inputs with this worker's own database copy (written once per job).
+_worker_inputs: dict[str, Any] = {}
+_worker_dirs: list[tempfile.TemporaryDirectory] = []
+
+
+def _inputs_here(job_id: str, job: ClusterJob) -> Any:
+    inputs = _worker_inputs.get(job_id)
+    if inputs is None:
+        database = None
+        for d in _worker_dirs:  # (the last job's copy: one job at a time is kept)
+            d.cleanup()
+        _worker_dirs.clear()
+        if job.database is not None:  # (inputs.database_copy is the driver's: not read here)
+            d = tempfile.TemporaryDirectory(prefix="gpsfm_worker_")
+            _worker_dirs.append(d)
+            database = Path(d.name) / "database.db"
+            database.write_bytes(job.database)
+        inputs = dataclasses.replace(job.inputs, database_copy=database)
+        _worker_inputs.clear()  # (one job at a time is kept)
+        _worker_inputs[job_id] = inputs
+    return inputs
+
+
+def run_cluster_task(job_id: str, job: ClusterJob, task: ClusterTask
+                     ) -> tuple[Any, dict[str, bytes] | None, dict[str, float]]:
+    """One cluster on a Dask worker: (the ModelResult without its reconstruction, or None;
+    the reconstruction's files; seconds per stage)."""
+    def awaited() -> PrincipalPointTest | None:
+        from distributed import Variable, get_client
+
+        # (a run that ends without a decision sets ABANDONED; the time limit is the run's)
+        limit = job.options.cluster_timeout_s or None
+        test = pickle.loads(Variable(f"gpsfm-pp-{job_id}", client=get_client()).get(
+            timeout=limit))
+        if isinstance(test, str) and test == ABANDONED:
+            raise RuntimeError("the run ended before its principal-point decision")
+        return test
+
+    with _worker_lock, quiet_pycolmap():
+        inputs = _inputs_here(job_id, job)
+        timer = StageTimer()
+        plan = RunPlan.resolve(job.options, job.threads).decided(task.principal_points)
+        m = reconstruct_cluster(task.k, task.image_ids, job.n_clusters, inputs, job.graph,
+                                plan, timer, awaited if task.await_principal_points else None)
+        files = model_to_bytes(m) if m is not None else None
+        return m, files, timer.times

@@ -1,0 +1,151 @@
+"""The clusters of a partitioned component on a Dask cluster (``--scheduler_address``): a
+``dask scheduler`` and two ``dask worker`` processes on 127.0.0.1, each in a mount namespace of
+its own with a fresh /tmp (as root, where ``unshare`` works), so that no worker can see the
+driver's temporary files: the model is the local run's, and a worker killed mid-run costs
+only its tasks."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("distributed")
+
+from gpsfm_colmap.controllers.demo import make_demo_database  # noqa: E402
+from gpsfm_colmap.controllers.mapper import MapperOptions, run_mapper  # noqa: E402
+from gpsfm_colmap.evaluation import compare_to_ground_truth  # noqa: E402
+from gpsfm_colmap.processors.partition import PartitionOptions  # noqa: E402
+
+#: Workers in a mount namespace with a /tmp of their own (the driver's files out of sight).
+ISOLATED = (hasattr(os, "geteuid") and os.geteuid() == 0 and shutil.which("unshare")
+            is not None and subprocess.run(["unshare", "--mount", "true"],
+                                           capture_output=True).returncode == 0)
+
+
+def _options(address: str = "") -> MapperOptions:
+    return MapperOptions(num_threads=1, scheduler_address=address, partition=PartitionOptions(
+        leaf_max_num_images=8, image_overlap=6))
+
+
+class DaskCluster:
+    """A scheduler and ``n`` workers (one thread each), each its own process group."""
+
+    def __init__(self, root: Path, n: int = 2) -> None:
+        self.root = root
+        file = root / "scheduler.json"
+        self.scheduler = subprocess.Popen(
+            [sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1",
+             "--port", "0", "--no-dashboard", "--scheduler-file", str(file)],
+            stdout=open(root / "scheduler.log", "w"), stderr=subprocess.STDOUT,
+            start_new_session=True)
+        deadline = time.monotonic() + 60
+        while not file.exists() and time.monotonic() < deadline:
+            time.sleep(0.2)
+        time.sleep(0.3)
+        self.address = json.loads(file.read_text())["address"]
+        self.workers = [self._worker(k) for k in range(n)]
+        from distributed import Client
+
+        with Client(self.address, timeout=60, set_as_default=False) as c:
+            c.wait_for_workers(n, timeout=120)
+
+    def _worker(self, k: int) -> subprocess.Popen:
+        cmd = [sys.executable, "-m", "distributed.cli.dask_worker", self.address,
+               "--nthreads", "1", "--no-dashboard", "--memory-limit", "0",
+               "--local-directory", "/tmp/dask-worker"]
+        if ISOLATED:
+            cmd = ["unshare", "--mount", "--propagation", "private", "bash", "-c",
+                   "mount -t tmpfs none /tmp && exec " + " ".join(cmd)]
+        return subprocess.Popen(cmd, stdout=open(self.root / f"worker{k}.log", "w"),
+                                stderr=subprocess.STDOUT, start_new_session=True)
+
+    def kill_worker(self, k: int) -> None:
+        os.killpg(self.workers[k].pid, signal.SIGKILL)
+        self.workers[k].wait()
+
+    def close(self) -> None:
+        for p in self.workers + [self.scheduler]:
+            try:
+                os.killpg(p.pid, signal.SIGKILL)
+            except OSError:
+                pass
+            p.wait()
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory):
+    d = tmp_path_factory.mktemp("dask")
+    truth = make_demo_database(d / "database.db", num_images=24, seed=0)
+    local = run_mapper(d / "database.db", _options())
+    return d, truth, local
+
+
+@pytest.fixture
+def cluster(tmp_path):
+    c = DaskCluster(tmp_path)
+    yield c
+    c.close()
+
+
+def _poses(m) -> dict[int, tuple]:
+    rec = m.reconstruction
+    return {i: (tuple(rec.image(i).cam_from_world().rotation.quat),
+                tuple(rec.image(i).cam_from_world().translation)) for i in rec.reg_image_ids()}
+
+
+def test_the_workers_see_none_of_the_drivers_files(cluster, tmp_path):
+    if not ISOLATED:
+        pytest.skip("not root, or no unshare: the workers share this machine's /tmp")
+    from distributed import Client
+
+    mine = tmp_path / "a_driver_file"
+    mine.write_text("x")
+    with Client(cluster.address, set_as_default=False) as c:
+        seen = c.gather([c.submit(os.path.exists, str(mine), pure=False, workers=[w])
+                         for w in c.scheduler_info()["workers"]])
+    assert seen == [False, False]
+
+
+def test_a_dask_cluster_gives_the_local_runs_model(scene, cluster):
+    db, _, local = scene
+    result = run_mapper(db / "database.db", _options(cluster.address))
+    (m,), (ref,) = result.models, local.models
+    assert m.clusters is not None and len(m.clusters) == 3 and m.verified
+    assert _poses(m) == _poses(ref)  # bit for bit: one thread a cluster, seeded by its index
+    assert np.array_equal(m.reconstruction.camera(1).params, ref.reconstruction.camera(1).params)
+
+
+def test_a_worker_killed_mid_run_costs_only_its_tasks(scene, cluster, tmp_path):
+    db, truth, local = scene
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "gpsfm_colmap", "mapper", "--database_path",
+           str(db / "database.db"), "--output_path", str(out), "--num_threads", "1",
+           "--leaf_max_num_images", "8", "--image_overlap", "6",
+           "--scheduler_address", cluster.address]
+    log = open(tmp_path / "mapper.log", "w+")
+    p = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
+    # once the clusters are on the workers (the first runs here meanwhile), one worker dies
+    deadline = time.monotonic() + 120
+    while "clusters on the Dask scheduler" not in (tmp_path / "mapper.log").read_text():
+        assert p.poll() is None and time.monotonic() < deadline, \
+            (tmp_path / "mapper.log").read_text()[-3000:]
+        time.sleep(0.2)
+    time.sleep(1.0)
+    cluster.kill_worker(0)
+    assert p.wait(timeout=300) == 0, (tmp_path / "mapper.log").read_text()[-3000:]
+    import pycolmap
+
+    rec = pycolmap.Reconstruction(str(out / "0"))
+    acc = compare_to_ground_truth(rec, truth)
+    ref = compare_to_ground_truth(local.models[0].reconstruction, truth)
+    assert acc["registered"] == 24
+    assert acc["rot_median_deg"] < 1.5 * ref["rot_median_deg"] + 0.01
