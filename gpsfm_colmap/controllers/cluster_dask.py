@@ -32,7 +32,13 @@ from typing import Any, Callable
 
 from ..estimators.metric_ba import PrincipalPointTest
 from ..log import logger
-from .cluster_executor import ClusterJob, ClusterOutcome, ClusterTask
+from .cluster_executor import (
+    ClusterJob,
+    ClusterOutcome,
+    ClusterTask,
+    attach_reconstruction,
+    detach_reconstruction,
+)
 
 #: Seconds to reach the scheduler before the run gives up on it.
 CONNECT_TIMEOUT_S = 30.0
@@ -47,11 +53,7 @@ def model_to_bytes(m: Any) -> dict[str, bytes]:
     with tempfile.TemporaryDirectory(prefix="gpsfm_cluster_") as d:
         m.reconstruction.write_binary(d)
         files = {p.name: p.read_bytes() for p in Path(d).iterdir()}
-    m.reconstruction = None
-    if m.metric is not None:
-        m.metric.reconstruction = None
-    if m.upgrade is not None:
-        m.upgrade.core_reconstruction = None
+    detach_reconstruction(m)
     return files
 
 
@@ -63,10 +65,7 @@ def model_from_bytes(m: Any, files: dict[str, bytes]) -> Any:
         for name, data in files.items():
             (Path(d) / name).write_bytes(data)
         rec = pycolmap.Reconstruction(d)
-    m.reconstruction = rec
-    if m.metric is not None:
-        m.metric.reconstruction = rec
-    return m
+    return attach_reconstruction(m, rec)
 
 
 def _run_on_worker(job_id: str, job: ClusterJob, task: ClusterTask) -> tuple:

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass, field
-from typing import Callable, Protocol
+from typing import TYPE_CHECKING, Callable, Protocol
 
 import numpy as np
 
@@ -21,6 +21,9 @@ from ..scene.view_graph import ViewGraph
 from .finish import ComponentInputs
 from .options import MapperOptions
 from .results import ModelResult
+
+if TYPE_CHECKING:
+    import pycolmap
 
 
 @dataclass
@@ -83,3 +86,22 @@ class ClusterExecutor(Protocol):
 
     def close(self, kill: bool = False) -> None:
         """End the workers (at once with ``kill``: the run is being abandoned)."""
+
+
+def detach_reconstruction(m: ModelResult) -> ModelResult:
+    """``m`` without its pycolmap objects (they do not pickle): the transports send the
+    reconstruction as COLMAP's files and :func:`attach_reconstruction` puts it back."""
+    m.reconstruction = None
+    if m.metric is not None:
+        m.metric.reconstruction = None
+    if m.upgrade is not None:
+        m.upgrade.core_reconstruction = None
+    return m
+
+
+def attach_reconstruction(m: ModelResult, rec: "pycolmap.Reconstruction") -> ModelResult:
+    """``m`` with its reconstruction ``rec`` back (:func:`detach_reconstruction`)."""
+    m.reconstruction = rec
+    if m.metric is not None:
+        m.metric.reconstruction = rec
+    return m

@@ -43,7 +43,13 @@ from pathlib import Path
 from typing import Any
 
 from ..log import logger
-from .cluster_executor import ClusterJob, ClusterOutcome, ClusterTask
+from .cluster_executor import (
+    ClusterJob,
+    ClusterOutcome,
+    ClusterTask,
+    attach_reconstruction,
+    detach_reconstruction,
+)
 
 
 def strip_model(m: Any, folder: Path) -> Any:
@@ -51,22 +57,13 @@ def strip_model(m: Any, folder: Path) -> Any:
     not pickle)."""
     folder.mkdir(parents=True, exist_ok=True)
     m.reconstruction.write_binary(str(folder))
-    m.reconstruction = None
-    if m.metric is not None:
-        m.metric.reconstruction = None
-    if m.upgrade is not None:
-        m.upgrade.core_reconstruction = None
-    return m
+    return detach_reconstruction(m)
 
 
 def restore_model(m: Any, folder: Path) -> Any:
     import pycolmap
 
-    rec = pycolmap.Reconstruction(str(folder))
-    m.reconstruction = rec
-    if m.metric is not None:
-        m.metric.reconstruction = rec
-    return m
+    return attach_reconstruction(m, pycolmap.Reconstruction(str(folder)))
 
 
 #: A worker's answer on its protocol pipe.
