@@ -12,6 +12,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -29,6 +30,19 @@ from gpsfm_colmap.processors.partition import PartitionOptions  # noqa: E402
 ISOLATED = (hasattr(os, "geteuid") and os.geteuid() == 0 and shutil.which("unshare")
             is not None and subprocess.run(["unshare", "--mount", "true"],
                                            capture_output=True).returncode == 0)
+
+
+def _fresh_tmp() -> str:
+    """Shell lines (in the worker's own mount namespace) that put an empty tmpfs on /tmp; a
+    Python environment that lives under /tmp (CI's venv) is bind-mounted back where it was,
+    so the worker still runs, while the driver's files stay out of sight."""
+    prefix = Path(sys.prefix).resolve()
+    tmp = Path(tempfile.gettempdir()).resolve()
+    if tmp not in prefix.parents:
+        return f"mount -t tmpfs none {tmp} && "
+    return (f"mount -t tmpfs none /mnt && mkdir /mnt/keep && mount --bind {prefix} /mnt/keep && "
+            f"mount -t tmpfs none {tmp} && mkdir -p {prefix} && "
+            f"mount --bind /mnt/keep {prefix} && ")
 
 
 def _options(address: str = "") -> MapperOptions:
@@ -64,7 +78,7 @@ class DaskCluster:
                "--local-directory", "/tmp/dask-worker"]
         if ISOLATED:
             cmd = ["unshare", "--mount", "--propagation", "private", "bash", "-c",
-                   "mount -t tmpfs none /tmp && exec " + " ".join(cmd)]
+                   _fresh_tmp() + "exec " + " ".join(cmd)]
         return subprocess.Popen(cmd, stdout=open(self.root / f"worker{k}.log", "w"),
                                 stderr=subprocess.STDOUT, start_new_session=True)
 
