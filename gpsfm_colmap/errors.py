@@ -9,6 +9,11 @@ class UserError(Exception):
     """A problem with the user's input or options (bad path, not a database, nothing matched)."""
 
 
+class ExecutorUnavailable(UserError):
+    """The cluster executor the user asked for (``--scheduler_address``) cannot be used: the
+    run stops, rather than lose the component."""
+
+
 class DatabaseError(UserError):
     """The database file cannot be read as a COLMAP database."""
 

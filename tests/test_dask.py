@@ -163,3 +163,31 @@ def test_a_worker_killed_mid_run_costs_only_its_tasks(scene, cluster, tmp_path):
     ref = compare_to_ground_truth(local.models[0].reconstruction, truth)
     assert acc["registered"] == 24
     assert acc["rot_median_deg"] < 1.5 * ref["rot_median_deg"] + 0.01
+
+
+def test_no_time_limit_gives_up_no_cluster(scene, cluster):
+    """``cluster_timeout_s = 0`` is no limit: every cluster is waited for and merged."""
+    import dataclasses
+
+    db, _, local = scene
+    result = run_mapper(db / "database.db", dataclasses.replace(
+        _options(cluster.address), cluster_timeout_s=0.0))
+    (m,) = result.models
+    assert all(c is not None for c in m.clusters) and len(m.merge.merged_clusters) == 3
+    assert _poses(m) == _poses(local.models[0])
+
+
+def test_an_unreachable_scheduler_is_the_users_to_fix(scene, capsys, monkeypatch):
+    """A scheduler nobody listens at: exit 2 with one sentence naming the flag, not a run
+    that loses its component."""
+    from gpsfm_colmap.cli import main
+    from gpsfm_colmap.controllers import cluster_dask
+
+    monkeypatch.setattr(cluster_dask, "CONNECT_TIMEOUT_S", 3.0)
+    db, _, _ = scene
+    code = main(["mapper", "--database_path", str(db / "database.db"), "--output_path",
+                 str(db / "unreachable"), "--leaf_max_num_images", "8", "--image_overlap", "6",
+                 "--scheduler_address", "tcp://127.0.0.1:9", "--quiet"])
+    err = capsys.readouterr().err
+    assert code == 2 and "check --scheduler_address" in err, err
+    assert not (db / "unreachable").exists()

@@ -100,7 +100,9 @@ class DaskExecutor:
             self.job_id = uuid.uuid4().hex
             #: What each worker receives once (the job, pickled), in bytes.
             self.job_bytes = len(pickle.dumps(job, protocol=pickle.HIGHEST_PROTOCOL))
-            self._job = self.client.scatter(job, broadcast=True)
+            # (hash=False: a key of its own, not one derived from the content, so another
+            # run's clean-up cannot take this run's data)
+            self._job = self.client.scatter(job, broadcast=True, hash=False)
             self._decision = Variable(f"gpsfm-pp-{self.job_id}", client=self.client)
         except BaseException:
             self.client.close()
@@ -136,6 +138,7 @@ class DaskExecutor:
             timeout_s: float | None = None) -> dict[int, ClusterOutcome]:
         if self._futures and not self._decided:
             raise RuntimeError("decide() first: the started tasks wait for the decision")
+        timeout_s = timeout_s or None  # (0: no limit)
         for t in tasks:
             self._submit(t)
         out: dict[int, ClusterOutcome] = {}
@@ -152,7 +155,7 @@ class DaskExecutor:
                 for k, f in pending.items():
                     f.cancel()
                     out[k] = ClusterOutcome(error=f"no answer within {timeout_s:.0f} s; given "
-                                                  "up")
+                                                  "up")  # (not run again: it may hang here)
                     if on_done is not None:
                         on_done(k, out[k])
                 pending.clear()
@@ -167,8 +170,10 @@ class DaskExecutor:
             m, files, times = future.result()
         except KilledWorker as e:  # the scheduler gave up on the workers that ran it
             return ClusterOutcome(error=f"its workers died ({e})", retry=True)
-        except Exception as e:  # the cluster's own failure: reported, the others go on
-            return ClusterOutcome(error=f"{type(e).__name__}: {e}".replace("\n", " "))
+        except Exception as e:  # (reconstruct_cluster catches the cluster's own failures:
+            # this is the transport's — a lost scheduler, a worker that cannot load the job)
+            return ClusterOutcome(error=f"{type(e).__name__}: {e}".replace("\n", " "),
+                                  retry=True)
         if m is not None:
             m = model_from_bytes(m, files)
         return ClusterOutcome(m, times)
@@ -178,15 +183,13 @@ class DaskExecutor:
         that waits for the decision is woken by :data:`ABANDONED` and ends), forget the job's
         data there and disconnect."""
         try:
-            if not self._decided:
+            if not self._decided:  # (left set: a task that reaches its wait later ends too)
                 self._decision.set(pickle.dumps(ABANDONED))
+            elif not kill:
+                self._decision.delete()  # (every task has ended: none waits any more)
             if self._futures:
                 self.client.cancel(list(self._futures.values()), force=True)
                 self._futures.clear()
-            try:
-                self._decision.delete()
-            except Exception:  # (the scheduler may be gone)
-                pass
             self.client.cancel([self._job], force=True)
         except Exception as e:  # pragma: no cover - a lost scheduler
             logger.debug("Dask clean-up: %s", e)

@@ -48,12 +48,22 @@ def run_cluster_task(job_id: str, job: ClusterJob, task: ClusterTask
     """One cluster on a Dask worker: (the ModelResult without its reconstruction, or None;
     the reconstruction's files; seconds per stage)."""
     def awaited() -> PrincipalPointTest | None:
-        from distributed import Variable, get_client
+        from distributed import Variable, get_client, get_worker
 
-        # (a run that ends without a decision sets ABANDONED; the time limit is the run's)
-        limit = job.options.cluster_timeout_s or None
-        test = pickle.loads(Variable(f"gpsfm-pp-{job_id}", client=get_client()).get(
-            timeout=limit))
+        # No time limit here (the driver's is the run's); a run that ends without a decision
+        # sets ABANDONED, and a task the scheduler has let go (its driver is gone) ends too.
+        variable = Variable(f"gpsfm-pp-{job_id}", client=get_client())
+        worker = get_worker()
+        key = worker.get_current_task()
+        while True:
+            try:
+                test = pickle.loads(variable.get(timeout=5.0))
+                break
+            except TimeoutError:
+                ts = worker.state.tasks.get(key)
+                if ts is None or ts.state in ("cancelled", "released", "forgotten"):
+                    raise RuntimeError("the run ended before its principal-point "
+                                       "decision") from None
         if isinstance(test, str) and test == ABANDONED:
             raise RuntimeError("the run ended before its principal-point decision")
         return test

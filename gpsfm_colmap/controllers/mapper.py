@@ -29,7 +29,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from ..errors import UnverifiedModelError, UserError
+from ..errors import ExecutorUnavailable, UnverifiedModelError, UserError
 from ..estimators.kernels import compile_seconds
 from ..io.database import check_database_path, write_sanitized_copy
 from ..io.model_writer import colour_points, prepare_output_path, write_models
@@ -80,7 +80,7 @@ def run_mapper(
                         m = reconstruct_partitioned(inputs, graph, plan, timer, cluster_timer)
                     else:
                         m = reconstruct_component(inputs, graph, plan, timer)
-                except UserError:  # (e.g. an unreachable Dask scheduler): the user's to fix
+                except ExecutorUnavailable:  # (an unreachable Dask scheduler): the user's
                     raise
                 except Exception as e:  # one component's failure must not cost the others
                     logger.warning("%s (%d images) failed: %s: %s; no model for it", label,

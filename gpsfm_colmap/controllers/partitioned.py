@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import UserError
+from ..errors import ExecutorUnavailable
 from ..estimators.cluster_merge import merge_clusters
 from ..estimators.kernels import set_num_threads
 from ..io.database import write_sanitized_copy
@@ -153,9 +153,9 @@ def open_executor(n_clusters: int, inputs: ComponentInputs, graph: ViewGraph,
             return DaskExecutor(options.scheduler_address, ClusterJob(
                 part, graph, options, n_clusters, threads=1,
                 log_level=logger.getEffectiveLevel(), database=database))
-        except OSError as e:
-            raise UserError(f"{e}; check --scheduler_address, or leave it out to run the "
-                            "clusters on this machine.") from None
+        except (OSError, ValueError, TypeError) as e:  # (unreachable; a malformed address)
+            raise ExecutorUnavailable(f"{e}; check --scheduler_address, or leave it out to run "
+                                      "the clusters on this machine.") from None
     workers = min(options.num_threads if options.cluster_workers <= 0
                   else options.cluster_workers, n_clusters - 1)
     if workers <= 1:
@@ -204,7 +204,13 @@ def cluster_stage(clusters: list[Cluster], inputs: ComponentInputs, graph: ViewG
                                         cluster_timer)
         pp_test = models[0].principal_points if models[0] is not None else None
         if executor is not None:
-            executor.decide(pp_test)
+            try:
+                executor.decide(pp_test)
+            except Exception as e:  # (e.g. the Dask scheduler lost): the clusters run here
+                logger.warning("the cluster executor failed (%s: %s); the clusters left run "
+                               "here", type(e).__name__, e)
+                executor.close(kill=True)
+                executor = None
         # The first cluster's principal-point test decides for the others and the merge (one
         # test instead of one per cluster: the same cameras).
         here = here.decided(pp_test)
@@ -219,9 +225,17 @@ def cluster_stage(clusters: list[Cluster], inputs: ComponentInputs, graph: ViewG
                 finished[0] += 1
                 logger.info("clusters: %d/%d done (cluster %d: %s)", finished[0], K, k + 1,
                             "a model" if outcome.model is not None else "no model")
-            outcomes = executor.run([ClusterTask(k, clusters[k].image_ids, pp_test)
-                                     for k in range(1, K) if k not in started], on_done=done,
-                                    timeout_s=plan.options.cluster_timeout_s)
+            try:
+                outcomes = executor.run([ClusterTask(k, clusters[k].image_ids, pp_test)
+                                         for k in range(1, K) if k not in started],
+                                        on_done=done, timeout_s=plan.options.cluster_timeout_s)
+            except Exception as e:  # (the transport itself failed): what is left runs here
+                logger.warning("the cluster executor failed (%s: %s); the clusters left run "
+                               "here", type(e).__name__, e)
+                executor.close(kill=True)
+                executor = None
+                outcomes = {k: ClusterOutcome(error=f"the executor failed ({e})", retry=True)
+                            for k in range(1, K)}
             for k, o in outcomes.items():
                 models[k] = o.model
                 if o.error:

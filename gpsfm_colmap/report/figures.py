@@ -292,7 +292,10 @@ def histogram_top(err: np.ndarray) -> float:
     """Where a histogram of errors ``err`` (k,) ≥ 0 stops: the 99.5th percentile, but no
     farther than 10 times the 90th (a few gross errors, such as the projective BA's outliers
     under its redescending loss, would otherwise put every inlier in the first bin)."""
-    top = min(float(np.percentile(err, 99.5)), 10.0 * float(np.percentile(err, 90)))
+    top = float(np.percentile(err, 99.5))
+    p90 = float(np.percentile(err, 90))
+    if p90 > 0:
+        top = min(top, 10.0 * p90)
     return top if top > 0 else 1.0
 
 
