@@ -11,7 +11,6 @@ from gpsfm_colmap.estimators.projective_ba import (
     ProjectiveBAOptions,
     projective_bundle_adjustment,
 )
-from gpsfm_colmap.estimators.triangulation import triangulate_tracks
 from conftest import shared_path
 from synthetic import normal_height, random_unit_intrinsics, ring_cameras
 
@@ -290,39 +289,13 @@ def _load_olsson(path):
     return n, view, track, xy, sd, M.shape[1]
 
 
-def _incremental_projective_start(n, view, track, xy, n_tracks):
-    """Rough projective cameras: 8-point F of images 0, 1, canonical cameras, then linear
-    resection of each further image from the points triangulated so far."""
-    sets = [dict(zip(track[view == i], np.flatnonzero(view == i))) for i in range(n)]
-    common = sorted(set(sets[0]) & set(sets[1]))
-    a = xy[[sets[0][t] for t in common]]
-    b = xy[[sets[1][t] for t in common]]
-    A = np.einsum("ki,kj->kij", np.c_[b, np.ones(len(b))], np.c_[a, np.ones(len(a))]).reshape(-1, 9)
-    F = np.linalg.svd(A)[2][-1].reshape(3, 3)  # x1ᵀ F x0 = 0
-    e = np.linalg.svd(F.T)[2][-1]  # Fᵀe = 0
-    ex = np.array([[0, -e[2], e[1]], [e[2], 0, -e[0]], [-e[1], e[0], 0]])
-    P = np.full((n, 3, 4), np.nan)
-    P[0] = np.eye(3, 4)
-    P[1] = np.c_[ex @ F, e]
-    for i in range(2, n):
-        have = np.isfinite(P[:, 0, 0])
-        m = have[view]
-        X, ok = triangulate_tracks(P, view, track, xy, n_tracks, obs_mask=m)
-        sel = np.flatnonzero((view == i) & ok[track])
-        Xi, u = X[track[sel]], xy[sel]
-        A = np.zeros((2 * len(sel), 12))
-        A[0::2, 0:4], A[0::2, 8:12] = Xi, -u[:, :1] * Xi
-        A[1::2, 4:8], A[1::2, 8:12] = Xi, -u[:, 1:] * Xi
-        P[i] = np.linalg.svd(A)[2][-1].reshape(3, 4)
-    X, ok = triangulate_tracks(P, view, track, xy, n_tracks)
-    return P, X
-
-
 def test_shared_olsson_house_runs():
     """Real tracks (House, 672 points × 10 views): BA from a rough start lowers the cost."""
     path = shared_path("olsson", "House.mat")
     n, view, track, xy, sd, n_tracks = _load_olsson(path)
-    P0, X0 = _incremental_projective_start(n, view, track, xy, n_tracks)
+    from gpsfm_colmap.estimators.reference import incremental_projective_start
+
+    P0, X0 = incremental_projective_start(n, view, track, xy, n_tracks)
     P1, X1, info = projective_bundle_adjustment(P0, X0, view, track, xy)
     assert np.all(np.isfinite(P1)) and info.final_cost < info.initial_cost
     r_px = np.linalg.norm(info.residuals, axis=1) * sd[view]

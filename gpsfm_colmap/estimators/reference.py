@@ -225,3 +225,36 @@ def triangulate_from_database(rec: pycolmap.Reconstruction, database_path: str,
     out["merged"] = int(tr.merge_all_tracks(topt))
     out["seconds"] = time.perf_counter() - t0
     return out
+
+
+def incremental_projective_start(n: int, view: np.ndarray, track: np.ndarray, xy: np.ndarray,
+                                 n_tracks: int) -> tuple[np.ndarray, np.ndarray]:
+    """A rough projective start for a projective BA (the tests' and benchmarks' baseline, not
+    the pipeline's, which starts from ADMM): 8-point F of images 0, 1, their canonical
+    cameras, then a linear resection (DLT) of each further image from the points triangulated
+    so far.  Observations ``view``, ``track`` (k,), ``xy`` (k, 2) normalised; returns
+    P (n, 3, 4) and X (n_tracks, 4)."""
+    from .triangulation import triangulate_tracks
+
+    sets = [dict(zip(track[view == i], np.flatnonzero(view == i))) for i in range(n)]
+    common = sorted(set(sets[0]) & set(sets[1]))
+    a = xy[[sets[0][t] for t in common]]
+    b = xy[[sets[1][t] for t in common]]
+    A = np.einsum("ki,kj->kij", np.c_[b, np.ones(len(b))], np.c_[a, np.ones(len(a))]).reshape(-1, 9)
+    F = np.linalg.svd(A)[2][-1].reshape(3, 3)  # x1ᵀ F x0 = 0
+    e = np.linalg.svd(F.T)[2][-1]  # Fᵀe = 0
+    ex = np.array([[0, -e[2], e[1]], [e[2], 0, -e[0]], [-e[1], e[0], 0]])
+    P = np.full((n, 3, 4), np.nan)
+    P[0] = np.eye(3, 4)
+    P[1] = np.c_[ex @ F, e]
+    for i in range(2, n):
+        have = np.isfinite(P[:, 0, 0])
+        X, ok = triangulate_tracks(P, view, track, xy, n_tracks, obs_mask=have[view])
+        sel = np.flatnonzero((view == i) & ok[track])
+        Xi, u = X[track[sel]], xy[sel]
+        A = np.zeros((2 * len(sel), 12))
+        A[0::2, 0:4], A[0::2, 8:12] = Xi, -u[:, :1] * Xi
+        A[1::2, 4:8], A[1::2, 8:12] = Xi, -u[:, 1:] * Xi
+        P[i] = np.linalg.svd(A)[2][-1].reshape(3, 4)
+    X, _ = triangulate_tracks(P, view, track, xy, n_tracks)
+    return P, X

@@ -33,7 +33,7 @@ import scipy.sparse
 from gpsfm_colmap.estimators import projective_ba as pba
 from gpsfm_colmap.estimators.linalg import normalize_rows
 from gpsfm_colmap.estimators.projective_ba import ProjectiveBAOptions, projective_bundle_adjustment
-from gpsfm_colmap.estimators.triangulation import triangulate_tracks
+from gpsfm_colmap.estimators.reference import incremental_projective_start
 from gpsfm_colmap.evaluation.synthetic import normal_height, random_unit_intrinsics, ring_scene
 from _common import SHARED_DATA
 
@@ -71,26 +71,7 @@ def olsson_problem(name: str):
     xy -= (np.stack([np.bincount(view, w, n) for w in xy.T], 1) / cnt[:, None])[view]
     sd = np.sqrt(np.bincount(view, np.sum(xy**2, 1), n) / cnt / 2)
     xy /= sd[view, None]
-    n_tracks = M.shape[1]
-    sets = [dict(zip(track[view == i], np.flatnonzero(view == i))) for i in range(n)]
-    common = sorted(set(sets[0]) & set(sets[1]))
-    a, b = xy[[sets[0][t] for t in common]], xy[[sets[1][t] for t in common]]
-    A = np.einsum("ki,kj->kij", np.c_[b, np.ones(len(b))], np.c_[a, np.ones(len(a))]).reshape(-1, 9)
-    F = np.linalg.svd(A)[2][-1].reshape(3, 3)
-    e = np.linalg.svd(F.T)[2][-1]
-    ex = np.array([[0, -e[2], e[1]], [e[2], 0, -e[0]], [-e[1], e[0], 0]])
-    P = np.full((n, 3, 4), np.nan)
-    P[0], P[1] = np.eye(3, 4), np.c_[ex @ F, e]
-    for i in range(2, n):
-        X, ok = triangulate_tracks(P, view, track, xy, n_tracks,
-                                   obs_mask=np.isfinite(P[:, 0, 0])[view])
-        sel = np.flatnonzero((view == i) & ok[track])
-        Xi, u = X[track[sel]], xy[sel]
-        A = np.zeros((2 * len(sel), 12))
-        A[0::2, 0:4], A[0::2, 8:12] = Xi, -u[:, :1] * Xi
-        A[1::2, 4:8], A[1::2, 8:12] = Xi, -u[:, 1:] * Xi
-        P[i] = np.linalg.svd(A)[2][-1].reshape(3, 4)
-    X, _ = triangulate_tracks(P, view, track, xy, n_tracks)
+    P, X = incremental_projective_start(n, view, track, xy, M.shape[1])
     return dict(name=name, P0=P, X0=X, view=view, track=track, xy=xy, delta=0.1 / sd, scale=sd)
 
 
