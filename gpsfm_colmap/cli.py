@@ -227,6 +227,9 @@ _CLI_OPTIONS: list[tuple[str, str, str]] = [
      "reconstructed alone and merged (0: one projective frame)"),
     ("image_overlap", "partition.image_overlap",
      "images each cluster shares with its neighbours (the merge aligns by them)"),
+    ("calibrate_once", "calibrate_once",
+     "calibrate a partitioned component once: the first cluster self-calibrates, the others "
+     "are upgraded with its cameras (0: every cluster self-calibrates)"),
     ("remove_suspect_pairs", "remove_suspect_pairs",
      "remove the suspect pairs everywhere (tracks and BA too) instead of down-weighting them"),
     ("verify", "verify",

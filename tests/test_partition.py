@@ -240,6 +240,46 @@ def test_partitioned_component_is_one_verified_model(partitioned_run):
     assert all(c.principal_points is None for c in m.clusters[1:])
 
 
+def test_clusters_after_the_first_are_upgraded_with_its_cameras(partitioned_run):
+    """Calibrate once: clusters 2 and 3 take cluster 1's refined cameras (no self-calibration,
+    no upgrade candidates), hold them in their metric BA, and the merged model refines them
+    once."""
+    result, truth = partitioned_run
+    (m,) = result.models
+    first = m.clusters[0]
+    assert first.upgrade.candidates[0].method != "known calibration"  # it self-calibrated
+    params = {c: np.array(first.reconstruction.cameras[c].params)
+              for c in first.reconstruction.cameras}
+    for c in m.clusters[1:]:
+        assert c.self_calibration is None and len(c.upgrade.candidates) == 1
+        assert c.upgrade.candidates[0].method.startswith("known calibration")
+        for cam_id, cam in c.reconstruction.cameras.items():
+            assert np.array_equal(cam.params, params[cam_id])  # held, to the last bit
+    assert "upgrade with the calibration" in result.cluster_times
+    assert "self-calibration" in result.cluster_times  # (the first cluster's)
+    # the merged model's cameras are refined again, on all images
+    merged = {c: np.array(cam.params) for c, cam in m.reconstruction.cameras.items()}
+    assert any(not np.array_equal(merged[c], params[c]) for c in merged)
+
+
+def test_every_cluster_self_calibrates_without_calibrate_once(tmp_path):
+    from gpsfm_colmap.controllers.demo import make_demo_database
+    from gpsfm_colmap.controllers.mapper import MapperOptions, run_mapper
+    from gpsfm_colmap.evaluation import compare_to_ground_truth
+
+    truth = make_demo_database(tmp_path / "database.db", num_images=24, seed=0)
+    options = MapperOptions(cluster_workers=1, calibrate_once=False, partition=PartitionOptions(
+        leaf_max_num_images=8, image_overlap=6))
+    result = run_mapper(tmp_path / "database.db", options)
+    (m,) = result.models
+    assert all(c is not None and c.self_calibration is not None for c in m.clusters)
+    assert not any(cand.method.startswith("known calibration")
+                   for c in m.clusters for cand in c.upgrade.candidates)
+    assert "upgrade with the calibration" not in result.cluster_times
+    acc = compare_to_ground_truth(m.reconstruction, truth)
+    assert acc["registered"] == 24 and acc["rot_median_deg"] < 0.2
+
+
 def test_partitioned_model_report(partitioned_run, tmp_path):
     pytest.importorskip("matplotlib")
     from gpsfm_colmap.report import write_report
@@ -388,12 +428,12 @@ def test_pool_skips_a_decision_its_task_did_not_ask_for():
 
     job = _empty_job(5)
     with ClusterPool(2, job) as pool:
-        left = pool.start([ClusterTask(k, np.arange(3), await_principal_points=True)
+        left = pool.start([ClusterTask(k, np.arange(3), await_decision=True)
                            for k in (1, 2, 3)])
         assert [t.k for t in left] == [3]  # one task a worker
         with pytest.raises(RuntimeError, match="decide"):
             pool.run([])
-        pool.decide(None)  # (no test: each cluster would test its own)
+        pool.decide(None)  # (no decision: each cluster would decide its own)
         out = pool.run(left + [ClusterTask(4, np.arange(3))], timeout_s=60)
         assert all(p.poll() is None for p in pool.procs)  # no worker choked on the line
     assert sorted(out) == [1, 2, 3, 4]
@@ -420,12 +460,17 @@ def test_pool_gives_up_a_cluster_whose_worker_hangs():
     assert all(o.model is None and not o.error for k, o in out.items() if k != 1)
 
 
-def test_a_freeing_decision_reaches_later_clusters_from_their_upgrade_choice(tmp_path, monkeypatch):
+@pytest.mark.parametrize("calibrate_once", [False, True])
+def test_a_freeing_decision_reaches_later_clusters_from_their_upgrade_choice(
+        tmp_path, monkeypatch, calibrate_once):
     """The first cluster's test frees the principal points (forced here: the demo's are at the
-    centres): every later cluster has them freed from its upgrade choice on (the first tests
-    after its choice), refines them freed, and does not test them itself.  (Deciding after the
-    choice instead, as the first cluster does, moved the camera centres of four partitioned
-    Strecha runs by +1.6 to +3.4 %: docs/performance.md, "The rules behind the defaults".)"""
+    centres).  Without calibrate-once, every later cluster has them freed from its upgrade
+    choice on (the first tests after its choice), refines them freed, and does not test them
+    itself.  (Deciding after the choice instead, as the first cluster does, moved the camera
+    centres of four partitioned Strecha runs by +1.6 to +3.4 %: docs/performance.md, "The
+    rules behind the defaults".)  With it, the later clusters run no upgrade choice and hold
+    the first cluster's cameras, freed principal points included; the merged model refines
+    them freed."""
     import dataclasses
 
     from gpsfm_colmap.controllers import component, finish
@@ -457,16 +502,24 @@ def test_a_freeing_decision_reaches_later_clusters_from_their_upgrade_choice(tmp
     monkeypatch.setattr(component, "choose_upgrade", choose)
     monkeypatch.setattr(finish, "refine_metric", refine)
     make_demo_database(tmp_path / "database.db", num_images=24, seed=0)
-    options = MapperOptions(cluster_workers=1, partition=PartitionOptions(
-        leaf_max_num_images=8, image_overlap=6))
+    options = MapperOptions(cluster_workers=1, calibrate_once=calibrate_once,
+                            partition=PartitionOptions(leaf_max_num_images=8, image_overlap=6))
     (m,) = run_mapper(tmp_path / "database.db", options).models
     K = len(m.clusters)
     assert K >= 3 and len(tests) == 1  # the first cluster's test only
-    assert in_choice == [False] + [True] * (K - 1)
-    # every cluster refined them freed (the first from its own test, the others from it),
-    # and the merged model too
     assert len(in_refinement) == K + 1
-    assert all(free and ids == (1,) for free, ids in in_refinement), in_refinement
+    if not calibrate_once:
+        assert in_choice == [False] + [True] * (K - 1)
+        # every cluster refined them freed (the first from its own test, the others from
+        # it), and the merged model too
+        assert all(free and ids == (1,) for free, ids in in_refinement), in_refinement
+        return
+    assert in_choice == [False]  # the first cluster's only
+    assert in_refinement[0] == (True, (1,)) and in_refinement[-1] == (True, (1,))
+    assert all(not free for free, _ in in_refinement[1:-1]), in_refinement
+    first = m.clusters[0].reconstruction.cameras[1]
+    for c in m.clusters[1:]:
+        assert c.reconstruction.cameras[1].principal_point_x == first.principal_point_x
 
 
 def test_the_time_per_stage_adds_up_to_the_run(partitioned_run):

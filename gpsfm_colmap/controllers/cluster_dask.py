@@ -3,7 +3,7 @@ ClusterExecutor (controllers.cluster_executor) behind ``--scheduler_address tcp:
 
 What crosses the network, and nothing else: the job (the component's images, keypoints, pairs,
 tracks, F's and the run's options) scattered once to every worker; per task, its cluster's
-image ids and principal-point decision; back, the cluster's ModelResult with its
+image ids and decision; back, the cluster's ModelResult with its
 reconstruction as the bytes of COLMAP's binary files.  A worker reads nothing of the driver's
 disk: pycolmap's track completion gets its database on the worker, written from the job's
 data (io.database.write_sanitized_copy, as the driver writes its own).
@@ -16,9 +16,9 @@ one cluster at a time (a process lock: the seed and numba's threads are the proc
 the job's threads, and every cluster is seeded from the run's seed and its index, so the
 model does not depend on which worker ran what.
 
-The tasks handed out with ``start`` wait, after their projective reconstruction and
-self-calibration, for the first cluster's principal-point decision: a Dask ``Variable``
-named for this job, which ``decide`` sets.
+The tasks handed out with ``start`` wait, after their projective reconstruction, for the
+first cluster's decision (principal points, calibration): a Dask ``Variable`` named for this
+job, which ``decide`` sets.
 """
 
 from __future__ import annotations
@@ -30,7 +30,6 @@ import uuid
 from pathlib import Path
 from typing import Any, Callable
 
-from ..estimators.metric_ba import PrincipalPointTest
 from ..log import logger
 from .cluster_executor import (
     ClusterJob,
@@ -39,6 +38,7 @@ from .cluster_executor import (
     attach_reconstruction,
     detach_reconstruction,
 )
+from .plan import ClusterDecision
 
 #: Seconds to reach the scheduler before the run gives up on it.
 CONNECT_TIMEOUT_S = 30.0
@@ -129,7 +129,7 @@ class DaskExecutor:
             self._submit(t)
         return list(tasks[self.workers:])
 
-    def decide(self, test: PrincipalPointTest | None) -> None:
+    def decide(self, test: ClusterDecision | None) -> None:
         self._decision.set(pickle.dumps(test, protocol=pickle.HIGHEST_PROTOCOL))
         self._decided = True
 

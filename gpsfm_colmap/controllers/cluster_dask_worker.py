@@ -10,12 +10,11 @@ import threading
 from pathlib import Path
 from typing import Any
 
-from ..estimators.metric_ba import PrincipalPointTest
 from ..log import StageTimer, quiet_pycolmap
 from .cluster_dask import ABANDONED, model_to_bytes
 from .cluster_executor import ClusterJob, ClusterTask
 from .partitioned import reconstruct_cluster
-from .plan import RunPlan
+from .plan import ClusterDecision, RunPlan
 
 #: One cluster at a time in a worker process (the seed and numba's thread pool are the
 #: process's), whatever the worker's thread count.
@@ -47,7 +46,7 @@ def run_cluster_task(job_id: str, job: ClusterJob, task: ClusterTask
                      ) -> tuple[Any, dict[str, bytes] | None, dict[str, float]]:
     """One cluster on a Dask worker: (the ModelResult without its reconstruction, or None;
     the reconstruction's files; seconds per stage)."""
-    def awaited() -> PrincipalPointTest | None:
+    def awaited() -> ClusterDecision | None:
         from distributed import Variable, get_client, get_worker
 
         # No time limit here (the driver's is the run's); a run that ends without a decision
@@ -62,17 +61,17 @@ def run_cluster_task(job_id: str, job: ClusterJob, task: ClusterTask
             except TimeoutError:
                 ts = worker.state.tasks.get(key)
                 if ts is None or ts.state in ("cancelled", "released", "forgotten"):
-                    raise RuntimeError("the run ended before its principal-point "
-                                       "decision") from None
+                    raise RuntimeError("the run ended before its cluster decision"
+                                       ) from None
         if isinstance(test, str) and test == ABANDONED:
-            raise RuntimeError("the run ended before its principal-point decision")
+            raise RuntimeError("the run ended before its cluster decision")
         return test
 
     with _worker_lock, quiet_pycolmap():
         inputs = _inputs_here(job_id, job)
         timer = StageTimer()
-        plan = RunPlan.resolve(job.options, job.threads).decided(task.principal_points)
+        plan = RunPlan.resolve(job.options, job.threads).under(task.decision)
         m = reconstruct_cluster(task.k, task.image_ids, job.n_clusters, inputs, job.graph,
-                                plan, timer, awaited if task.await_principal_points else None)
+                                plan, timer, awaited if task.await_decision else None)
         files = model_to_bytes(m) if m is not None else None
         return m, files, timer.times

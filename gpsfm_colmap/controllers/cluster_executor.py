@@ -2,8 +2,8 @@
 partitioned mapper uses, and what travels through it.
 
 The mapper runs the first cluster itself while an executor starts on the next ones; those
-wait, after their projective reconstruction and self-calibration, for the first cluster's
-principal-point decision (``decide``); then ``run`` takes the rest, each on the first free
+wait, after their projective reconstruction, for the first cluster's decision (``decide``:
+its principal-point test and calibration); then ``run`` takes the rest, each on the first free
 worker.  A cluster whose worker died comes back with ``retry`` set and the mapper runs it
 itself.  controllers.cluster_pool is today's executor (worker processes on this machine).
 """
@@ -16,10 +16,10 @@ from typing import TYPE_CHECKING, Callable, Protocol
 
 import numpy as np
 
-from ..estimators.metric_ba import PrincipalPointTest
 from ..scene.view_graph import ViewGraph
 from .finish import ComponentInputs
 from .options import MapperOptions
+from .plan import ClusterDecision
 from .results import ModelResult
 
 if TYPE_CHECKING:
@@ -46,11 +46,11 @@ class ClusterJob:
 class ClusterTask:
     k: int
     image_ids: np.ndarray  #: (n,) the cluster's images
-    #: The principal-point decision the cluster runs under (None: its own test, or awaited).
-    principal_points: PrincipalPointTest | None = None
-    #: Wait for the mapper's principal-point decision (``decide``) before the upgrade choice:
-    #: a task handed out before the first cluster, whose test decides, is done.
-    await_principal_points: bool = False
+    #: The decision the cluster runs under (None: its own, or awaited).
+    decision: ClusterDecision | None = None
+    #: Wait for the mapper's decision (``decide``) before the metric upgrade: a task handed
+    #: out before the first cluster, which decides, is done.
+    await_decision: bool = False
 
 
 @dataclass
@@ -76,8 +76,8 @@ class ClusterExecutor(Protocol):
     def start(self, tasks: list[ClusterTask]) -> list[ClusterTask]:
         """Hand one task to each idle worker now; returns the tasks not handed out."""
 
-    def decide(self, test: PrincipalPointTest | None) -> None:
-        """The principal-point decision to every task of ``start`` that awaits it."""
+    def decide(self, decision: ClusterDecision | None) -> None:
+        """The decision to every task of ``start`` that awaits it."""
 
     def run(self, tasks: list[ClusterTask],
             on_done: Callable[[int, ClusterOutcome], None] | None = None,

@@ -19,12 +19,12 @@ worker that dies costs its cluster only: its images are left to the merge's abso
 registration, like a cluster that failed.
 
 The tasks handed out while the parent still reconstructs the first cluster (``start``) wait,
-after their projective reconstruction and self-calibration, for its principal-point decision:
-the line ``pp TEST`` (a pickle of the test, or ``-`` for none), which the parent sends
+after their projective reconstruction, for its decision (principal points, calibration):
+the line ``pp DECISION`` (a pickle of the decision, or ``-`` for none), which the parent sends
 (``decide``) when the first cluster is done.  A worker whose cluster ended before it asked
 skips the line.  So the workers' start-up and those clusters' projective reconstructions
 overlap the first cluster, and every cluster's model is the one it would have had with the
-decision in its options from the start (the stages before the upgrade choice do not use it).
+decision in its options from the start (the stages before the upgrade do not use it).
 A task's time limit counts from its hand-over, or for a waiting one from the decision.
 """
 
@@ -150,7 +150,7 @@ class ClusterPool:
         ``start``'s tasks do: a task ``run`` hands out has its decision in its options)."""
         if not todo:
             return
-        t = dataclasses.replace(todo.pop(0), await_principal_points=awaiting)
+        t = dataclasses.replace(todo.pop(0), await_decision=awaiting)
         path = self.dir / f"task{t.k}.pkl"
         with open(path, "wb") as f:
             pickle.dump(t, f, protocol=pickle.HIGHEST_PROTOCOL)
@@ -172,10 +172,10 @@ class ClusterPool:
         return todo
 
     def decide(self, test: Any) -> None:
-        """The principal-point decision to every worker whose task awaits it."""
+        """The decision to every worker whose task awaits it."""
         path = "-"
         if test is not None:
-            path = str(self.dir / "principal_points.pkl")
+            path = str(self.dir / "decision.pkl")
             with open(path, "wb") as f:
                 pickle.dump(test, f, protocol=pickle.HIGHEST_PROTOCOL)
         for w in sorted(self._awaiting):

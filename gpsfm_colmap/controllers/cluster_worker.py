@@ -12,22 +12,21 @@ import signal
 import sys
 from pathlib import Path
 
-from ..estimators.metric_ba import PrincipalPointTest
 from ..log import StageTimer, disable_progress_bars, logger, quiet_pycolmap
 from .cluster_executor import ClusterJob, ClusterOutcome, ClusterTask
 from .cluster_pool import strip_model
 from .partitioned import reconstruct_cluster
-from .plan import RunPlan
+from .plan import ClusterDecision, RunPlan
 
 
-def awaited_decision() -> PrincipalPointTest | None:
-    """The parent's principal-point decision: the next ``pp`` line on stdin (blocks).  Any
+def awaited_decision() -> ClusterDecision | None:
+    """The parent's decision: the next ``pp`` line on stdin (blocks).  Any
     other line (or the pipe's end) means the protocol is lost: the worker ends at once, and
     the parent runs its cluster again itself (as for a worker that died)."""
     line = sys.stdin.readline()
     key, _, path = line.strip().partition(" ")
     if key != "pp":
-        logger.error("expected the principal-point decision, got %r; worker ends", line)
+        logger.error("expected the cluster decision, got %r; worker ends", line)
         logging.shutdown()
         os._exit(3)
     if path == "-":
@@ -70,10 +69,10 @@ def main(job_path: str) -> int:
                 with open(task_path, "rb") as f:
                     task: ClusterTask = pickle.load(f)
                 timer = StageTimer()
-                plan = RunPlan.resolve(job.options, job.threads).decided(task.principal_points)
+                plan = RunPlan.resolve(job.options, job.threads).under(task.decision)
                 m = reconstruct_cluster(task.k, task.image_ids, job.n_clusters, inputs,
                                         job.graph, plan, timer,
-                                        awaited_decision if task.await_principal_points
+                                        awaited_decision if task.await_decision
                                         else None)
                 if m is not None:
                     m = strip_model(m, out_dir / str(k))

@@ -1,7 +1,9 @@
 """The single-frame component mapper: one projective frame for the whole component.
 
     projective reconstruction (cover, ADMM, cameras, BA)       controllers.projective
-    -> self-calibration (metric upgrade)                       processors.upgrade_choice
+    -> with the component's calibration decided (a cluster):
+       the upgrade with known cameras                          processors.upgrade_choice
+       else self-calibration (metric upgrade)                  processors.upgrade_choice
     -> upgrade choice (when self-calibration is unreliable)    processors.upgrade_choice
     -> principal points: free when the core tracks tell them   processors.principal_points
     -> metric refinement -> verification                       controllers.finish
@@ -17,22 +19,25 @@ from typing import Callable
 
 import numpy as np
 
-from ..estimators.metric_ba import PrincipalPointTest
 from ..log import StageTimer, logger
 from ..processors.principal_points import principal_point_stage
-from ..processors.upgrade_choice import choose_upgrade, self_calibration_stage
+from ..processors.upgrade_choice import (
+    calibrated_upgrade,
+    choose_upgrade,
+    self_calibration_stage,
+)
 from ..scene.component import ComponentProblem
 from ..scene.tracks import longest_tracks_per_view
 from ..scene.view_graph import ViewGraph
 from .finish import ComponentInputs, Start, finish, refine_and_verify
 from .options import MapperOptions
-from .plan import RunPlan
+from .plan import ClusterDecision, RunPlan
 from .projective import ProjectiveOptions, ProjectiveResult, projective_reconstruction
 from .results import ModelResult
 
-#: Blocks until the principal-point decision for this component is known (a cluster's: the
-#: first cluster's test); None: the component tests its own.
-AwaitDecision = Callable[[], "PrincipalPointTest | None"]
+#: Blocks until the decision for this component is known (a cluster's: the first cluster's
+#: principal-point test and calibration); None: the component decides its own.
+AwaitDecision = Callable[[], "ClusterDecision | None"]
 
 
 def reconstruct_component(inputs: ComponentInputs, graph: ViewGraph, plan: RunPlan,
@@ -42,7 +47,7 @@ def reconstruct_component(inputs: ComponentInputs, graph: ViewGraph, plan: RunPl
     model.  ``retry``: build the projective reconstruction once more from every valid triplet
     when the first gives no usable model (default: ``projective_retry``).  ``final_ba``: run
     the final BA (a cluster's is the merged model's).  ``await_decision``: called at most
-    once, before the first upgrade choice (the stages before do not use the decision)."""
+    once, before the first metric upgrade (the stages before do not use the decision)."""
     options = plan.options
     problem = component_problem(inputs, graph, options)
     attempts = projective_attempts(options, options.projective_retry if retry is None
@@ -56,7 +61,7 @@ def reconstruct_component(inputs: ComponentInputs, graph: ViewGraph, plan: RunPl
             return p
         if not decided:
             decided.append(await_decision())
-        return p.decided(decided[0])
+        return p.under(decided[0])
 
     for attempt, projective_options in enumerate(attempts):
         last = attempt == len(attempts) - 1
@@ -87,8 +92,10 @@ def reconstruct_frame(problem: ComponentProblem, projective_options: ProjectiveO
                       ) -> ModelResult | None:
     """One projective reconstruction, its metric upgrade, refinement and verification; None
     when it places too few images, when no upgrade explains the images (unless ``last``) or
-    when nothing is left to refine.  ``decide``: the plan with the principal-point decision,
-    applied from the upgrade choice on."""
+    when nothing is left to refine.  ``decide``: the plan with the cluster decision, applied
+    from the metric upgrade on: with a calibration, the upgrade with known cameras
+    (processors.upgrade_choice.calibrated_upgrade; no self-calibration, upgrade choice or
+    principal-point test), and where it does not explain the images, self-calibration."""
     options, data = plan.options, inputs.data
     image_ids = problem.image_ids
     with timer("projective reconstruction"):
@@ -97,23 +104,36 @@ def reconstruct_frame(problem: ComponentProblem, projective_options: ProjectiveO
         logger.warning("component of %d images: only %d placed", len(image_ids),
                        int(proj.registered.sum()))
         return None
-    with timer("self-calibration"):
-        sc = self_calibration_stage(problem, proj, data, options.upgrade_choice(
-            plan.metric_ba()))
     plan = decide(plan)
-    with timer("upgrade choice"):
-        choice = choose_upgrade(problem, proj, sc, data, options.upgrade_choice(
-            plan.metric_ba()))
-    if choice.projective is not None:  # the consistent block's upgrade: its views only
-        proj, sc = choice.projective, choice.self_calibration
-    if not (choice.explains_core or last):
-        logger.info("no metric upgrade explains half of the core observations (best %d of %d)",
-                    choice.candidates[choice.chosen].explained, choice.core_observations)
-        return None
-    with timer("principal-point test"):
-        pp_test = principal_point_stage(choice, problem.image_ids[proj.registered], data,
-                                        plan.metric_ba())
-    plan = plan.decided(pp_test)
+    choice = pp_test = sc = None
+    if plan.calibration is not None:  # calibrated once: the upgrade with known cameras
+        with timer("upgrade with the calibration"):
+            choice = calibrated_upgrade(problem, proj, data, plan.calibration,
+                                        options.upgrade_choice(plan.metric_ba()))
+        if choice is None or not choice.explains_core:
+            logger.warning("the component's calibration does not explain this part of it; it "
+                           "self-calibrates on its own")
+            choice, plan = None, plan.uncalibrated()
+        elif choice.projective is not None:  # the views that agree with it only
+            proj = choice.projective
+    if choice is None:
+        with timer("self-calibration"):
+            sc = self_calibration_stage(problem, proj, data, options.upgrade_choice(
+                plan.metric_ba()))
+        with timer("upgrade choice"):
+            choice = choose_upgrade(problem, proj, sc, data, options.upgrade_choice(
+                plan.metric_ba()))
+        if choice.projective is not None:  # the consistent block's upgrade: its views only
+            proj, sc = choice.projective, choice.self_calibration
+        if not (choice.explains_core or last):
+            logger.info("no metric upgrade explains half of the core observations (best %d "
+                        "of %d)", choice.candidates[choice.chosen].explained,
+                        choice.core_observations)
+            return None
+        with timer("principal-point test"):
+            pp_test = principal_point_stage(choice, problem.image_ids[proj.registered], data,
+                                            plan.metric_ba())
+        plan = plan.decided(pp_test)
     note = "" if choice.core_ba is None else (
         f"metric BA on the core tracks: {choice.core_ba.iterations} iterations, "
         f"{choice.core_ba.seconds:.2f} s")

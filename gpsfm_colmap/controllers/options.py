@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from ..errors import UserError
 from ..estimators.cluster_merge import ClusterMergeOptions
 from ..estimators.efns import EFNSOptions
+from ..estimators.known_calibration import KnownCalibrationOptions
 from ..estimators.metric_ba import MetricBAOptions
 from ..estimators.metric_refinement import MetricRefinementOptions
 from ..estimators.projective_ba import ProjectiveBAOptions
@@ -63,6 +64,14 @@ class MapperOptions:
     #: one model: one projective frame of a large aerial survey bends until no metric upgrade
     #: explains it; clusters of a few dozen images do not.
     partition: PartitionOptions = field(default_factory=PartitionOptions)
+    #: Calibrate a partitioned component once: the first cluster self-calibrates (and tests
+    #: its principal points), and every other cluster is upgraded with its refined cameras
+    #: (estimators.known_calibration: no focal search, no candidate BAs, the intrinsics held
+    #: in its metric BA) — a cluster the calibration does not explain self-calibrates on its
+    #: own.  The merged model refines the intrinsics once.  False: every cluster
+    #: self-calibrates.
+    calibrate_once: bool = True
+    known_calibration: KnownCalibrationOptions = field(default_factory=KnownCalibrationOptions)
     cluster_merge: ClusterMergeOptions = field(default_factory=ClusterMergeOptions)
     #: Ceres' relative function tolerance 1e-3: the metric BA starts from cameras already
     #: refined on the core tracks, and 1e-3 gives the same rotations and focal lengths as 1e-6
@@ -154,7 +163,7 @@ class MapperOptions:
     #: worker's threads wherever it runs).
     cluster_workers: int = 0
     #: A cluster whose worker has not answered within this many seconds (counted from when
-    #: the task was handed over, or from the principal-point decision it waited for) is given
+    #: the task was handed over, or from the first cluster's decision it waited for) is given
     #: up: the worker killed, the cluster's images placed by absolute pose like a failed
     #: cluster's, so a hang costs this long, not the run.  Raise it together with
     #: ``--leaf_max_num_images``.  The first cluster, which runs in this process, has no limit.
@@ -212,7 +221,7 @@ class MapperOptions:
             self_calibration=self.self_calibration, metric_ba=metric_ba,
             calibration_blocks=self.calibration_blocks, use_blocks=self.register_images,
             max_candidates=self.max_upgrade_candidates, min_model_size=self.min_model_size,
-            core_tracks=self.core_tracks_per_image > 0)
+            core_tracks=self.core_tracks_per_image > 0, known_calibration=self.known_calibration)
 
     def metric_refinement(self, metric_ba: MetricBAOptions) -> MetricRefinementOptions:
         """The metric refinement's options with ``metric_ba`` (RunPlan.metric_ba)."""

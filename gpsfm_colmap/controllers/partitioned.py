@@ -2,9 +2,10 @@
 
     partition into overlapping clusters                        processors.partition
     -> every cluster as a component of its own                 controllers.component
-       (the first here, the others on an executor's workers:   controllers.cluster_executor,
-        each waits for the first cluster's principal-point      controllers.cluster_pool)
-        decision; a cluster whose worker died runs here)
+       (the first here, self-calibrated; the others on an      controllers.cluster_executor,
+        executor's workers, each upgraded with the first       controllers.cluster_pool
+        cluster's cameras and principal-point decision
+        (calibrate once); a cluster whose worker died runs here)
     -> merge by the shared images                              estimators.cluster_merge
     -> metric refinement of the whole component from the merged cameras (images no merged
        cluster placed: by absolute pose) -> verification       controllers.finish
@@ -32,7 +33,7 @@ from .cluster_executor import ClusterExecutor, ClusterJob, ClusterOutcome, Clust
 from .cluster_pool import ClusterPool
 from .component import AwaitDecision, component_problem, reconstruct_component
 from .finish import ComponentInputs, Start, finish, refine_and_verify
-from .plan import RunPlan, seed_pycolmap
+from .plan import ClusterDecision, RunPlan, seed_pycolmap
 from .results import ClusterStageResult, ModelResult
 
 
@@ -196,24 +197,27 @@ def cluster_stage(clusters: list[Cluster], inputs: ComponentInputs, graph: ViewG
             # The workers start on clusters 2, 3, ... now; each waits for the first cluster's
             # principal-point decision before its upgrade choice.
             n = executor.workers
-            left = executor.start([ClusterTask(k, clusters[k].image_ids,
-                                               await_principal_points=True)
+            left = executor.start([ClusterTask(k, clusters[k].image_ids, await_decision=True)
                                    for k in range(1, 1 + n)])
             started = set(range(1, 1 + n)) - {t.k for t in left}
         models[0] = reconstruct_cluster(0, clusters[0].image_ids, K, inputs, graph, here,
                                         cluster_timer)
         pp_test = models[0].principal_points if models[0] is not None else None
+        decision = ClusterDecision(pp_test, first_calibration(models[0], plan))
+        if decision.calibration is not None:
+            logger.info("calibrated once: the other clusters are upgraded with cluster 1's "
+                        "cameras (%s)", calibration_text(decision.calibration, inputs))
         if executor is not None:
             try:
-                executor.decide(pp_test)
+                executor.decide(decision)
             except Exception as e:  # (e.g. the Dask scheduler lost): the clusters run here
                 logger.warning("the cluster executor failed (%s: %s); the clusters left run "
                                "here", type(e).__name__, e)
                 executor.close(kill=True)
                 executor = None
         # The first cluster's principal-point test decides for the others and the merge (one
-        # test instead of one per cluster: the same cameras).
-        here = here.decided(pp_test)
+        # test instead of one per cluster: the same cameras), and its cameras are theirs.
+        here = here.under(decision)
         if executor is not None:
             finished = [1]
 
@@ -226,7 +230,7 @@ def cluster_stage(clusters: list[Cluster], inputs: ComponentInputs, graph: ViewG
                 logger.info("clusters: %d/%d done (cluster %d: %s)", finished[0], K, k + 1,
                             "a model" if outcome.model is not None else "no model")
             try:
-                outcomes = executor.run([ClusterTask(k, clusters[k].image_ids, pp_test)
+                outcomes = executor.run([ClusterTask(k, clusters[k].image_ids, decision)
                                          for k in range(1, K) if k not in started],
                                         on_done=done, timeout_s=plan.options.cluster_timeout_s)
             except Exception as e:  # (the transport itself failed): what is left runs here
@@ -260,3 +264,25 @@ def cluster_stage(clusters: list[Cluster], inputs: ComponentInputs, graph: ViewG
         pp_test = next((m.principal_points for m in models
                         if m is not None and m.principal_points is not None), None)
     return ClusterStageResult(models, pp_test, errors, rerun)
+
+
+def first_calibration(m: ModelResult | None, plan: RunPlan) -> dict[int, np.ndarray] | None:
+    """The component's calibration from the first cluster's model (camera_id -> (p,) its
+    refined parameters), or None: no verified model, or ``calibrate_once`` off."""
+    if m is None or not m.verified or not plan.options.calibrate_once:
+        return None
+    rec = m.reconstruction
+    used = {rec.image(i).camera_id for i in rec.reg_image_ids()}
+    return {int(c): np.array(rec.cameras[c].params, dtype=float) for c in sorted(used)}
+
+
+def calibration_text(calibration: dict[int, np.ndarray], inputs: ComponentInputs) -> str:
+    """The calibration's focal lengths in words (camera_id: px)."""
+    from ..scene.camera import mean_focal_length
+
+    parts = []
+    for c, params in calibration.items():
+        cam = inputs.data.cameras[c]
+        f = mean_focal_length(dataclasses.replace(cam, params=params))
+        parts.append(f"camera {c}: focal length {f:.1f} px")
+    return ", ".join(parts)

@@ -1,11 +1,13 @@
 """A run's plan: the options resolved once when a run starts (threads, seed), and the decisions
-taken during the run (the principal-point test that holds for a component and its clusters),
-carried as data instead of rewritten options."""
+taken during the run (the principal-point test and the calibration that hold for a
+partitioned component's clusters), carried as data instead of rewritten options."""
 
 from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+
+import numpy as np
 
 from ..estimators.kernels import available as kernels_available
 from ..estimators.kernels import set_num_threads
@@ -25,6 +27,18 @@ def seed_pycolmap(seed: int) -> None:
 
 
 @dataclass(frozen=True)
+class ClusterDecision:
+    """What the first cluster of a partitioned component decides for the others (sent to the
+    workers that wait for it: controllers.cluster_executor)."""
+
+    #: Its principal-point test (None: none was run; each cluster tests its own).
+    principal_points: PrincipalPointTest | None = None
+    #: camera_id -> (p,) COLMAP parameters of its refined cameras: the component's calibration,
+    #: with which the other clusters are upgraded (None: each self-calibrates).
+    calibration: dict[int, np.ndarray] | None = None
+
+
+@dataclass(frozen=True)
 class RunPlan:
     """What a run (or one worker's share of it) runs with."""
 
@@ -33,6 +47,10 @@ class RunPlan:
     #: The principal-point test whose decision holds here (a cluster's: the first cluster's;
     #: None: each component tests its own).
     principal_points: PrincipalPointTest | None = None
+    #: camera_id -> (p,) parameters: the component's calibration, decided once (a cluster's:
+    #: the first cluster's cameras); the upgrade uses it and the metric BA holds it.  None:
+    #: each component (cluster) self-calibrates.
+    calibration: dict[int, np.ndarray] | None = None
 
     @classmethod
     def resolve(cls, options: MapperOptions, num_threads: int | None = None) -> "RunPlan":
@@ -55,7 +73,8 @@ class RunPlan:
     def with_threads(self, num_threads: int) -> "RunPlan":
         """This plan with ``num_threads`` threads (sets numba's pool: the caller sets it back)."""
         plan = RunPlan.resolve(self.options, num_threads)
-        return dataclasses.replace(plan, principal_points=self.principal_points)
+        return dataclasses.replace(plan, principal_points=self.principal_points,
+                                   calibration=self.calibration)
 
     def decided(self, test: PrincipalPointTest | None) -> "RunPlan":
         """This plan under ``test``'s decision (None: unchanged)."""
@@ -63,8 +82,26 @@ class RunPlan:
             return self
         return dataclasses.replace(self, principal_points=test)
 
+    def under(self, decision: ClusterDecision | None) -> "RunPlan":
+        """This plan under a cluster decision: its principal-point test and calibration (None:
+        unchanged)."""
+        if decision is None:
+            return self
+        return dataclasses.replace(self.decided(decision.principal_points),
+                                   calibration=decision.calibration)
+
+    def uncalibrated(self) -> "RunPlan":
+        """This plan without a decided calibration (a cluster that self-calibrates)."""
+        return dataclasses.replace(self, calibration=None)
+
     def metric_ba(self) -> MetricBAOptions:
-        """The metric BA's options under the plan's principal-point decision: the cameras the
-        test freed refined; none tested again."""
+        """The metric BA's options under the plan's decisions: the cameras the principal-point
+        test freed refined, none tested again; with a decided calibration, the intrinsics held
+        (they are refined once, on the whole component)."""
         o = self.options.metric_ba
-        return o if self.principal_points is None else decided(o, self.principal_points)
+        if self.principal_points is not None:
+            o = decided(o, self.principal_points)
+        if self.calibration is not None:
+            o = dataclasses.replace(o, refine_focal_length=False, refine_principal_point=False,
+                                    refine_extra_params=False, principal_point_min_images=0)
+        return o

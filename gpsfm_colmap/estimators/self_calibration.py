@@ -41,6 +41,10 @@ __all__ = [
     "self_calibrate",
     "decompose_cameras",
     "rq3",
+    "canonical_frame",
+    "reference_permutation",
+    "cheirality_fraction",
+    "metric_frame",
 ]
 
 
@@ -448,7 +452,7 @@ def start_text(name: str) -> str:
     return name
 
 
-def _cheirality_fraction(Pm: np.ndarray, Xm: np.ndarray, obs: tuple | None) -> float:
+def cheirality_fraction(Pm: np.ndarray, Xm: np.ndarray, obs: tuple | None) -> float:
     """Fraction of (camera, point) pairs with positive depth, ``Pm`` (n, 3, 4) metric, ``Xm``
     (m, 4) metric homogeneous; over the observations when ``obs`` is given, else over all pairs."""
     s = np.sign(np.linalg.det(Pm[:, :, :3]))
@@ -499,7 +503,7 @@ def _check_inputs(P, X, principal_points, image_sizes, camera_index, focal_prior
     return P, X, sizes, pp, cam, n_cam, prior
 
 
-def _reference_permutation(n: int, obs_image_index, obs_point_index):
+def reference_permutation(n: int, obs_image_index, obs_point_index):
     """The reference image (canonical frame ``P_ref = [I | 0]``): the most observed one.
 
     Returns ``(ref, perm (n,), inv_perm (n,), obs)``: ``perm`` puts ``ref`` first (``P[perm]``),
@@ -541,7 +545,7 @@ def _prenormalise(P, sizes, pp, cam, n_cam, prior):
     return Pn, f0, f0_cam, log_prior
 
 
-def _canonical_frame(Pn: np.ndarray, X: np.ndarray):
+def canonical_frame(Pn: np.ndarray, X: np.ndarray):
     """The canonical frame ``A = [Pn_0; C_0ᵀ]`` so that ``Pn_0 A⁻¹ = [I | 0]``.
 
     Returns ``(Pc (n, 3, 4) = Pn A⁻¹ of unit norm, Pc_0 = [I | 0] exactly, Xc (m, 4) = X Aᵀ,
@@ -610,7 +614,7 @@ def _refine_candidates(prob: _Problem, starts, start_costs, chosen, Pc, Xc, obs,
         Hc = prob.H(sol.x)
         Pm = Pc @ Hc
         Xm = np.linalg.solve(Hc, Xc.T).T
-        frac = _cheirality_fraction(Pm, Xm, obs)
+        frac = cheirality_fraction(Pm, Xm, obs)
         frac = max(frac, 1.0 - frac)  # a reflection is free
         candidates.append(dict(name=name, theta=sol.x, cost=float(sol.cost), nfev=int(sol.nfev),
                                cheirality=frac, start_cost=float(start_costs[i])))
@@ -628,23 +632,30 @@ def _best_candidate(candidates: list[dict], opt: SelfCalibrationOptions) -> dict
 
 def _upgrade(theta: np.ndarray, prob: _Problem, Ainv: np.ndarray, P: np.ndarray, X: np.ndarray,
              obs, opt: SelfCalibrationOptions):
-    """Step 4: ``H`` in the input (pixel) frame with cheirality and the similarity gauge fixed.
+    """Step 4: ``H`` in the input (pixel) frame with cheirality and the similarity gauge fixed
+    (:func:`metric_frame`); ``Ainv`` (4, 4) the canonical frame."""
+    return metric_frame(Ainv @ prob.H(theta), P, X, obs, opt.at_infinity_tol)
 
-    ``P`` (n, 3, 4), ``X`` (m, 4) the (permuted) input, ``Ainv`` (4, 4) the canonical frame.
-    Returns ``(H (4, 4), K (n, 3, 3), R (n, 3, 3), t (n, 3), Xm (m, 3) metric points (NaN at
-    infinity), cheirality fraction, reflected?, d the median camera distance that became 1)``.
+
+def metric_frame(H: np.ndarray, P: np.ndarray, X: np.ndarray, obs, at_infinity_tol: float):
+    """A metric upgrade ``H`` (4, 4) of cameras ``P`` (n, 3, 4) and points ``X`` (m, 4) with
+    cheirality and the similarity gauge fixed: mirrored when most observed points
+    (``obs``: image index, point index; None: all pairs) lie behind their cameras, the camera
+    centroid moved to the origin and the median camera distance from it scaled to 1.
+    Returns ``(H (4, 4), K (n, 3, 3), R (n, 3, 3), t (n, 3), Xm (m, 3) metric points (NaN
+    at infinity: ``|T| <= at_infinity_tol * ||X||``), cheirality fraction, reflected?, d the
+    median camera distance that became 1)``.
     """
-    H = Ainv @ prob.H(theta)
-    H /= np.linalg.norm(H)
+    H = H / np.linalg.norm(H)
     Pm = P @ H
     Xh = np.linalg.solve(H, X.T).T
-    frac = _cheirality_fraction(Pm, Xh, obs)
+    frac = cheirality_fraction(Pm, Xh, obs)
     reflected = frac < 0.5
     if reflected:
         H = H @ np.diag([-1.0, -1.0, -1.0, 1.0])
         Pm = P @ H
         Xh = np.linalg.solve(H, X.T).T
-        frac = _cheirality_fraction(Pm, Xh, obs)
+        frac = cheirality_fraction(Pm, Xh, obs)
     K, R, t = decompose_cameras(Pm)
     centres = -np.einsum("nji,nj->ni", R, t)
     c_bar = centres.mean(axis=0)
@@ -660,7 +671,7 @@ def _upgrade(theta: np.ndarray, prob: _Problem, Ainv: np.ndarray, P: np.ndarray,
     Xh = np.linalg.solve(H, X.T).T
     with np.errstate(invalid="ignore", divide="ignore"):
         scale = np.linalg.norm(Xh, axis=1)
-        at_inf = ~(np.abs(Xh[:, 3]) > opt.at_infinity_tol * scale)
+        at_inf = ~(np.abs(Xh[:, 3]) > at_infinity_tol * scale)
         Xm = Xh[:, :3] / Xh[:, 3:4]
     Xm[at_inf | ~np.all(np.isfinite(Xh), axis=1)] = np.nan
     return H, K, R, t, Xm, frac, reflected, d
@@ -788,11 +799,11 @@ def self_calibrate(
     P, X, sizes, pp, cam, n_cam, prior = _check_inputs(
         P, X, principal_points, image_sizes, camera_index, focal_prior)
     # the reference image is permuted to the front, undone at the end
-    ref, perm, inv_perm, obs = _reference_permutation(P.shape[0], obs_image_index,
+    ref, perm, inv_perm, obs = reference_permutation(P.shape[0], obs_image_index,
                                                       obs_point_index)
     P, sizes, pp, cam = P[perm], sizes[perm], pp[perm], cam[perm]
     Pn, f0, f0_cam, log_prior = _prenormalise(P, sizes, pp, cam, n_cam, prior)
-    Pc, Xc, Ainv = _canonical_frame(Pn, X)
+    Pc, Xc, Ainv = canonical_frame(Pn, X)
     prob = _Problem(Pc, cam, n_cam, log_prior, opt)
     starts, start_costs, chosen = _start_values(prob, Pc, f0, log_prior, opt)
     candidates = _refine_candidates(prob, starts, start_costs, chosen, Pc, Xc, obs, opt)
@@ -812,3 +823,4 @@ def self_calibrate(
     return SelfCalibrationResult(H=H, K=K[inv_perm], R=R[inv_perm], t=t[inv_perm], X=Xm,
                                  focal=focal, method=best["name"], reliable=info["ok"],
                                  alternatives=list(info.get("alternatives", [])), info=info)
+

@@ -12,6 +12,7 @@ from typing import Any
 
 import numpy as np
 
+from ..estimators.known_calibration import KnownCalibrationOptions, upgrade_with_calibration
 from ..estimators.metric_ba import BAReport, MetricBAOptions, bundle_adjust
 from ..estimators.metric_refinement import build_metric
 from ..estimators.self_calibration import (
@@ -46,6 +47,8 @@ class UpgradeChoiceOptions:
     #: The projective core ran on a subset of the tracks (the candidates are judged on it);
     #: False: self-calibration's upgrade, unjudged.
     core_tracks: bool = True
+    #: The upgrade with known cameras (calibrated_upgrade).
+    known_calibration: KnownCalibrationOptions = field(default_factory=KnownCalibrationOptions)
 
 
 @dataclass
@@ -176,6 +179,29 @@ def self_calibrate_views(problem: ComponentProblem, proj, data: DatabaseData,
     )
 
 
+def judge_candidate(problem: ComponentProblem, proj, data: DatabaseData, method: str,
+                    K: np.ndarray, R: np.ndarray, t: np.ndarray, options: UpgradeChoiceOptions,
+                    camera_params: dict[int, np.ndarray] | None = None):
+    """A candidate upgrade K (r, 3, 3) [R (r, 3, 3) | t (r, 3)] of ``proj``'s registered
+    views judged on the core tracks: triangulated, one metric BA (``camera_params``:
+    camera_id -> (p,) parameters to start from), and the core observations within the filter
+    threshold counted.  Returns ``(UpgradeCandidate, the core reconstruction, its BAReport,
+    (K, R, t) after the BA)``."""
+    threshold = options.metric_ba.filter_max_reproj_error
+    reg = np.flatnonzero(proj.registered)
+    _, ov, ot, oxy = problem.registered_observations(proj.registered)
+    in_core = problem.core[ot]
+    rec = build_metric(problem, proj.registered, data, K, R, t, threshold * 4, in_core=in_core)
+    for camera_id, params in (camera_params or {}).items():
+        if rec.exists_camera(int(camera_id)):
+            rec.cameras[int(camera_id)].params = params
+    pre = bundle_adjust(rec, options.metric_ba, refine_extra_params=False)
+    K, R, t = metric_cameras(rec, problem.image_ids[reg])
+    _, ok = triangulate_metric(K, R, t, problem.sizes[reg], ov, ot, oxy,
+                               problem.tracks.n_tracks, threshold, obs_mask=in_core)
+    return UpgradeCandidate(method, int(ok.sum()), int(in_core.sum())), rec, pre, (K, R, t)
+
+
 def choose_upgrade(problem: ComponentProblem, proj, sc, data: DatabaseData,
                    options: UpgradeChoiceOptions) -> UpgradeChoice:
     """Self-calibration's upgrade; when it is unreliable, the first of these whose metric BA on
@@ -204,16 +230,9 @@ def choose_upgrade(problem: ComponentProblem, proj, sc, data: DatabaseData,
     best_rec, best_share = None, -1.0
     for k, (cand, p) in enumerate(candidates()):
         reg = np.flatnonzero(p.registered)
-        _, ov, ot, oxy = problem.registered_observations(p.registered)
-        in_core = problem.core[ot]
-        rec = build_metric(problem, p.registered, data, cand.K, cand.R, cand.t, threshold * 4,
-                            in_core=in_core)
-        pre = bundle_adjust(rec, options.metric_ba, refine_extra_params=False)
-        K, R, t = metric_cameras(rec, problem.image_ids[reg])
-        _, ok = triangulate_metric(K, R, t, problem.sizes[reg], ov, ot, oxy,
-                                   problem.tracks.n_tracks, threshold, obs_mask=in_core)
-        c = UpgradeCandidate(cand.method, int(ok.sum()), int(in_core.sum()),
-                             block=p is not proj)
+        c, rec, pre, (K, R, t) = judge_candidate(problem, p, data, cand.method, cand.K, cand.R,
+                                                 cand.t, options)
+        c.block = p is not proj
         choice.candidates.append(c)
         if not sc.reliable:
             logger.info("upgrade candidate %d (%s%s): %d of %d core observations within %.0f "
@@ -238,3 +257,130 @@ def choose_upgrade(problem: ComponentProblem, proj, sc, data: DatabaseData,
             refine_extra_params=False)
         choice.K, choice.R, choice.t = metric_cameras(best_rec, reg_ids)
     return choice
+
+
+def calibration_matrices(problem: ComponentProblem, data: DatabaseData,
+                         calibration: dict[int, np.ndarray]) -> np.ndarray | None:
+    """(n, 3, 3) the calibration of every view of ``problem`` from ``calibration`` (camera_id
+    -> (p,) COLMAP parameters of the camera's model), or None when a view's camera has none."""
+    import pycolmap
+
+    K = {}
+    for camera_id, params in calibration.items():
+        c = data.cameras.get(int(camera_id))
+        if c is not None and c.model_known:
+            K[int(camera_id)] = pycolmap.Camera(model=c.model, width=c.width, height=c.height,
+                                                params=params).calibration_matrix()
+    cams = [data.images[int(i)].camera_id for i in problem.image_ids]
+    if any(c not in K for c in cams):
+        return None
+    return np.array([K[c] for c in cams])
+
+
+def calibrated_upgrade(problem: ComponentProblem, proj, data: DatabaseData,
+                       calibration: dict[int, np.ndarray], options: UpgradeChoiceOptions
+                       ) -> UpgradeChoice | None:
+    """The metric upgrade of ``proj`` with the component's cameras known (``calibration``:
+    camera_id -> (p,) parameters; estimators.known_calibration), judged on the core tracks by
+    one metric BA (``options.metric_ba``: the intrinsics held).  When fewer than half of the
+    views agree with the calibration (a projective frame of a near-planar scene can be bent
+    as a whole, each part consistent on its own), the largest co-visible block that agrees
+    (processors.calibration_blocks) is upgraded and the other views are left to be placed
+    by absolute pose.  None when a view's camera is not in ``calibration`` or no block of
+    ``calibration_blocks.min_fraction`` of the views agrees."""
+    K_all = calibration_matrices(problem, data, calibration)
+    if K_all is None:
+        return None
+    reg = np.flatnonzero(proj.registered)
+    n = reg.size
+
+    def upgrade(views: np.ndarray):
+        try:
+            return _calibrated_views(problem, proj, K_all, views, options)
+        except (RuntimeError, ValueError, np.linalg.LinAlgError) as e:
+            logger.debug("%d views: the upgrade with the calibration failed (%s)", len(views),
+                         e)
+            return None
+
+    up = upgrade(reg)
+    if up is None:
+        return None
+    if up.consistent.sum() >= max(options.min_model_size, 0.5 * n):
+        return _judged(problem, proj, data, "known calibration", reg[up.consistent], up, K_all,
+                       calibration, options)
+    co = problem.core_obs
+    C = covisibility(problem.obs_view[co], problem.core_index[problem.tracks.obs_track[co]],
+                     len(problem.image_ids))
+    enough = max(options.min_model_size,
+                 int(np.ceil(options.calibration_blocks.min_fraction * n)))
+    block, up_block = largest_consistent_block(C, reg, upgrade, options.calibration_blocks,
+                                               enough=enough)
+    if block is None or len(block) < enough:
+        logger.info("upgrade with the component's calibration: no block of %.0f %% of the "
+                    "images agrees with it (largest %d of %d)",
+                    100 * options.calibration_blocks.min_fraction,
+                    0 if block is None else len(block), n)
+        return None
+    return _judged(problem, proj, data, "known calibration, a consistent block",
+                   np.sort(np.asarray(block)), up_block, K_all, calibration, options)
+
+
+def _judged(problem: ComponentProblem, proj, data: DatabaseData, method: str,
+            views: np.ndarray, up: "_CalibratedViews", K_all: np.ndarray,
+            calibration: dict[int, np.ndarray], options: UpgradeChoiceOptions
+            ) -> UpgradeChoice:
+    """The upgrade ``up`` of ``views`` (the others left to be placed by absolute pose) judged
+    on the core tracks (judge_candidate) as an UpgradeChoice."""
+    reg = np.flatnonzero(proj.registered)
+    p = proj
+    if views.size < reg.size:
+        registered = np.zeros_like(proj.registered)
+        registered[views] = True
+        unplaced = dict(proj.unplaced)
+        unplaced.update({int(v): "its projective camera disagrees with the component's "
+                         "calibration" for v in reg if not registered[v]})
+        p = dataclasses.replace(proj, registered=registered, unplaced=unplaced)
+    at = np.searchsorted(up.views, views)
+    c, rec, pre, (K, R, t) = judge_candidate(problem, p, data, method, K_all[views],
+                                             up.R[at], up.t[at], options,
+                                             camera_params=calibration)
+    c.block = views.size < reg.size
+    logger.info("upgrade with the component's calibration (%s, %d of %d images): %d of %d "
+                "core observations within %.0f px after a metric BA (%d iterations, %.2f s)",
+                method, views.size, reg.size, c.explained, c.core_observations,
+                options.metric_ba.filter_max_reproj_error, pre.iterations, pre.seconds)
+    return UpgradeChoice(K, R, t, candidates=[c], core_observations=c.core_observations,
+                         core_ba=pre, core_reconstruction=rec,
+                         camera_params={int(k): np.asarray(v, dtype=float).copy()
+                                        for k, v in calibration.items()},
+                         projective=p if c.block else None)
+
+
+@dataclass
+class _CalibratedViews:
+    """estimators.known_calibration's upgrade of some views (``views`` (b,) sorted)."""
+
+    views: np.ndarray
+    R: np.ndarray  #: (b, 3, 3)
+    t: np.ndarray  #: (b, 3)
+    consistent: np.ndarray  #: (b,) bool
+
+    @property
+    def reliable(self) -> bool:  # (processors.calibration_blocks asks)
+        return bool(self.consistent.all())
+
+
+def _calibrated_views(problem: ComponentProblem, proj, K_all: np.ndarray, views: np.ndarray,
+                      options: UpgradeChoiceOptions) -> _CalibratedViews:
+    """The upgrade of ``views`` (b,) sorted view indices with their known K (``K_all`` (n, 3,
+    3)), with the core observations among them (for cheirality)."""
+    pos = np.full(len(problem.image_ids), -1)
+    pos[views] = np.arange(len(views))
+    co = problem.core_obs
+    ov = problem.obs_view[co]
+    inside = pos[ov] >= 0
+    up = upgrade_with_calibration(
+        proj.P[views], proj.X, K_all[views], options.known_calibration,
+        obs_image_index=pos[ov][inside],
+        obs_point_index=problem.core_index[problem.tracks.obs_track[co]][inside])
+    return _CalibratedViews(np.asarray(views), up.R, up.t, up.consistent)
