@@ -80,3 +80,42 @@ def test_compiled_and_cached_kernels_agree(tmp_path):
     loaded = run()
     assert all(k in compiled for k in ("efns", "ba", "admm"))
     assert compiled == loaded
+
+
+def test_a_first_demo_compiles_in_the_background(tmp_path):
+    """On a fresh numba cache the demo runs the numpy routes at once while a detached child
+    fills the cache (no compile counted in its figure); once the child is done the cache is
+    warm and the next demo loads the kernels (nothing compiled, nothing in the background)."""
+    import time
+
+    env = dict(os.environ, NUMBA_CACHE_DIR=str(tmp_path / "cache"))
+    env.pop("GPSFM_NO_NUMBA", None)
+    env.pop("GPSFM_COMPILE", None)
+
+    def demo() -> subprocess.CompletedProcess:
+        r = subprocess.run([sys.executable, "-m", "gpsfm_colmap", "demo", "--num_images", "12",
+                            "--output_path", str(tmp_path / "out")], env=env,
+                           capture_output=True, text=True, timeout=600)
+        assert r.returncode == 0, r.stderr[-3000:]
+        return r
+
+    def warm() -> bool:
+        r = subprocess.run([sys.executable, "-c", "from gpsfm_colmap.estimators.kernels "
+                            "import cache_is_warm; print(cache_is_warm())"], env=env,
+                           capture_output=True, text=True, timeout=120, check=True)
+        return r.stdout.strip() == "True"
+
+    assert not warm()
+    first = demo()
+    assert "a background process compiles them" in first.stderr
+    assert "compiling" not in first.stdout  # (its figure has no compile in it)
+    assert "demo: registered 12/12" in first.stdout
+    lock = tmp_path / "cache" / "gpsfm_warm.lock"
+    deadline = time.monotonic() + 900
+    while lock.exists() and time.monotonic() < deadline:
+        time.sleep(2)
+    assert not lock.exists(), (tmp_path / "cache" / "gpsfm_warm.log").read_text()[-3000:]
+    assert warm(), (tmp_path / "cache" / "gpsfm_warm.log").read_text()[-3000:]
+    second = demo()
+    assert "background" not in second.stderr and "compiling" not in second.stderr
+    assert "compiling" not in second.stdout
