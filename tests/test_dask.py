@@ -79,8 +79,10 @@ class DaskCluster:
         if ISOLATED:
             cmd = ["unshare", "--mount", "--propagation", "private", "bash", "-c",
                    _fresh_tmp() + "exec " + " ".join(cmd)]
+        # (from "/": the test's own folder may be under the /tmp the worker no longer sees,
+        # as a clone of CI's is, and a worker whose current folder is gone cannot start)
         return subprocess.Popen(cmd, stdout=open(self.root / f"worker{k}.log", "w"),
-                                stderr=subprocess.STDOUT, start_new_session=True)
+                                stderr=subprocess.STDOUT, start_new_session=True, cwd="/")
 
     def kill_worker(self, k: int) -> None:
         os.killpg(self.workers[k].pid, signal.SIGKILL)
