@@ -531,3 +531,35 @@ def test_the_time_per_stage_adds_up_to_the_run(partitioned_run):
     assert sum(times.values()) == pytest.approx(total, abs=0.01)
     assert "clusters" in times and "projective reconstruction" not in times
     assert result.cluster_times["projective reconstruction"] > 0
+
+
+def test_the_first_cluster_calibrates_only_the_cameras_it_sees_often_enough():
+    """A camera with fewer than CALIBRATION_MIN_IMAGES images in the first cluster is left
+    out of the calibration (the clusters with its images self-calibrate); with none left,
+    there is no calibration."""
+    import dataclasses
+
+    from gpsfm_colmap.controllers.mapper import MapperOptions
+    from gpsfm_colmap.controllers.partitioned import CALIBRATION_MIN_IMAGES, first_calibration
+    from gpsfm_colmap.controllers.plan import RunPlan
+    from gpsfm_colmap.controllers.results import ModelResult
+
+    pycolmap.set_random_seed(0)
+    opt = pycolmap.SyntheticDatasetOptions()
+    opt.num_rigs, opt.num_cameras_per_rig, opt.num_frames_per_rig = 2, 1, 6
+    rec = pycolmap.synthesize_dataset(opt)
+    cams = sorted(rec.cameras)
+    assert len(cams) == 2
+    # the second camera keeps only CALIBRATION_MIN_IMAGES - 1 of its images
+    second = [i for i in rec.reg_image_ids() if rec.image(i).camera_id == cams[1]]
+    deregister_images(rec, second[CALIBRATION_MIN_IMAGES - 1:])
+    m = ModelResult(rec, np.array(sorted(rec.images)), {})
+    plan = RunPlan.resolve(MapperOptions())
+    calibration = first_calibration(m, plan)
+    assert sorted(calibration) == [cams[0]]
+    assert np.array_equal(calibration[cams[0]], rec.cameras[cams[0]].params)
+    first = [i for i in rec.reg_image_ids() if rec.image(i).camera_id == cams[0]]
+    deregister_images(rec, first[CALIBRATION_MIN_IMAGES - 1:])
+    assert first_calibration(m, plan) is None
+    assert first_calibration(m, dataclasses.replace(
+        plan, options=dataclasses.replace(plan.options, calibrate_once=False))) is None

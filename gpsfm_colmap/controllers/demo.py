@@ -58,11 +58,12 @@ def make_demo_database(path: Path, num_images: int = 24, seed: int = 0,
 def run_demo(output_path: str | None = None, num_images: int = 24, seed: int = 0) -> dict:
     """Make the scene, run the mapper, print its accuracy; returns the accuracy dict.  A first
     demo after installing runs the numpy routes while a background process fills numba's
-    cache (kernels.compile_in_background): the compile would be most of its time."""
-    from ..estimators.kernels import compile_in_background, compile_seconds
+    cache (controllers.warm_kernels): the compile would be most of its time."""
+    from ..estimators.kernels import compile_seconds
     from .mapper import MapperOptions, reconstruct
+    from .warm_kernels import compile_in_background_if_cold
 
-    compile_in_background()
+    compile_in_background_if_cold(default="background")
 
     tmp = None
     if output_path is None:

@@ -43,6 +43,7 @@ from .options import MapperOptions
 from .partitioned import reconstruct_partitioned
 from .plan import RunPlan, seed_pycolmap
 from .results import MapperResult, ModelResult
+from .warm_kernels import compile_in_background_if_cold
 
 __all__ = ["MapperOptions", "MapperResult", "ModelResult", "reconstruct", "run_mapper"]
 
@@ -55,6 +56,7 @@ def run_mapper(
     options.validate()
     with quiet_pycolmap():
         t_start, compiled = time.perf_counter(), compile_seconds()
+        compile_in_background_if_cold()  # (GPSFM_COMPILE=background: a cold cache)
         plan = RunPlan.resolve(options)                                 # 0. the run's plan
         seed_pycolmap(plan.options.seed)
         options = plan.options

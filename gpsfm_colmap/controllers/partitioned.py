@@ -266,14 +266,26 @@ def cluster_stage(clusters: list[Cluster], inputs: ComponentInputs, graph: ViewG
     return ClusterStageResult(models, pp_test, errors, rerun)
 
 
+#: A camera is calibrated by the first cluster when it has at least this many of its images
+#: (fewer tell its focal length poorly; the clusters with its other images self-calibrate).
+CALIBRATION_MIN_IMAGES = 5
+
+
 def first_calibration(m: ModelResult | None, plan: RunPlan) -> dict[int, np.ndarray] | None:
-    """The component's calibration from the first cluster's model (camera_id -> (p,) its
-    refined parameters), or None: no verified model, or ``calibrate_once`` off."""
+    """The component's calibration from the first cluster's model (camera_id -> (p,) the
+    refined parameters of each camera with ``CALIBRATION_MIN_IMAGES`` images there), or None:
+    no verified model, no such camera, or ``calibrate_once`` off.  (Where every image has a
+    camera of its own, as COLMAP's feature extractor makes them without
+    ``--ImageReader.single_camera``, there is none, and every cluster self-calibrates.)"""
     if m is None or not m.verified or not plan.options.calibrate_once:
         return None
     rec = m.reconstruction
-    used = {rec.image(i).camera_id for i in rec.reg_image_ids()}
-    return {int(c): np.array(rec.cameras[c].params, dtype=float) for c in sorted(used)}
+    count: dict[int, int] = {}
+    for i in rec.reg_image_ids():
+        c = int(rec.image(i).camera_id)
+        count[c] = count.get(c, 0) + 1
+    return {c: np.array(rec.cameras[c].params, dtype=float) for c in sorted(count)
+            if count[c] >= CALIBRATION_MIN_IMAGES} or None
 
 
 def calibration_text(calibration: dict[int, np.ndarray], inputs: ComponentInputs) -> str:

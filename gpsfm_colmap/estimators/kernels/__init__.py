@@ -61,7 +61,7 @@ from ...log import logger
 __all__ = ["available", "zlib_after_pycolmap", "set_num_threads", "get_num_threads",
            "camera_pair_blocks", "linearize_blocks", "schur_reduce", "schur_back_substitute",
            "triplet_admm", "rank6_step", "efns_prepare", "efns_outputs", "efns_solve",
-           "efns_fields", "compile_seconds", "compile_in_background", "cache_is_warm"]
+           "efns_fields", "compile_seconds", "use_numpy_routes", "cache_is_warm", "cache_dir"]
 
 _numba = None
 #: The compiled submodules imported so far (name -> module), and what a first compile of each
@@ -164,40 +164,25 @@ def available() -> bool:
             _numba = False
         if _numba and zlib_after_pycolmap() and not _mangle_in_a_child(_numba):
             _numba = False
-        if _numba and _compile_mode() == "background" and not cache_is_warm() and \
-                _warm_in_background():
-            _numba = False
         if _numba:
             _listen_to_compiles(_numba)
     return bool(_numba)
 
 
-#: How a cold numba cache is filled (``compile_in_background``; ``GPSFM_COMPILE``):
-#: "foreground" (this process compiles each kernel on its first call) or "background".
-_mode: list[str] = []
+def use_numpy_routes() -> None:
+    """The numpy routes for the rest of this process (one route a process: a run's model
+    does not depend on when a kernel became available): what a run does while a background
+    process fills numba's cache (controllers.warm_kernels).  Call it before the first
+    kernel; :func:`available` is False from here on."""
+    global _numba
+    _numba = False
 
 
-def compile_in_background(enabled: bool = True) -> None:
-    """Fill a cold numba cache in a child process while this one runs the numpy routes
-    (``enabled``), instead of compiling here on first use: the demo's choice, where the
-    compile (about a minute on two cores) would be most of a first run.  ``GPSFM_COMPILE``
-    (``background`` or ``foreground``) overrides it.  Takes effect if called before the
-    first :func:`available`."""
-    _mode[:] = ["background" if enabled else "foreground"]
-
-
-def _compile_mode() -> str:
-    env = os.environ.get("GPSFM_COMPILE", "").strip().lower()
-    if env in ("background", "foreground"):
-        return env
-    return _mode[0] if _mode else "foreground"
-
-
-def _cache_dir():
+def cache_dir():
     """numba's cache folder for these kernels (``NUMBA_CACHE_DIR``, else this package's
     ``__pycache__``: with NUMBA_CACHE_DIR set numba caches there and only there).  A guess of
     numba's own locator, used only to tell a warm cache (the announcement, the background
-    compile), never to read or write its files."""
+    compile), never to read or write numba's own files."""
     from pathlib import Path
 
     user = os.environ.get("NUMBA_CACHE_DIR")
@@ -216,51 +201,8 @@ def _has_index(d, stem: str) -> bool:
 def cache_is_warm() -> bool:
     """Every kernel has an entry in numba's on-disk cache (an entry a changed source
     invalidates is recompiled on first use, as without one)."""
-    d = _cache_dir()
+    d = cache_dir()
     return all(_has_index(d, stem) for name in _WHAT for stem in _stems(name))
-
-
-#: A warming child that has not finished within this many seconds is taken for dead: its
-#: lock is stale.
-_WARM_LOCK_STALE_S = 900.0
-
-
-def _warm_in_background() -> bool:
-    """Start the child that compiles the kernels into numba's cache
-    (:mod:`.warm`, detached: it outlives this process), unless one is at work already (its
-    lock file in the cache folder); True when one is (this process then uses the numpy
-    routes), False when none could start (it compiles here)."""
-    import subprocess
-    import sys
-
-    d = _cache_dir()
-    lock = d / "gpsfm_warm.lock"
-    try:
-        d.mkdir(parents=True, exist_ok=True)
-        try:
-            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
-        except FileExistsError:
-            if time.time() - lock.stat().st_mtime < _WARM_LOCK_STALE_S:
-                logger.info("numba's kernels are being compiled by another process; this run "
-                            "uses the slower numpy routes")
-                return True
-            lock.unlink(missing_ok=True)  # (stale: its child died)
-            fd = os.open(lock, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
-        os.close(fd)
-        env = {k: v for k, v in os.environ.items() if k != "GPSFM_COMPILE"}
-        env.update(GPSFM_COMPILE="foreground", NUMBA_NUM_THREADS="1", OMP_NUM_THREADS="1")
-        with open(d / "gpsfm_warm.log", "wb") as log:
-            subprocess.Popen([sys.executable, "-m", f"{__name__}.warm", str(lock)],
-                             stdin=subprocess.DEVNULL, stdout=log, stderr=log, env=env,
-                             start_new_session=True, close_fds=True)
-    except OSError as e:  # (a read-only installation; no process could start)
-        logger.debug("no background compile (%s); the kernels compile here", e)
-        lock.unlink(missing_ok=True)
-        return False
-    logger.info("numba's kernels are not compiled yet (a first run after installing): a "
-                "background process compiles them into numba's cache (a minute or two), and "
-                "this run uses the slower numpy routes; later runs load the kernels")
-    return True
 
 
 def _announce_compile(stems, what: str) -> None:
@@ -268,9 +210,9 @@ def _announce_compile(stems, what: str) -> None:
     its on-disk cache: the first run after installing spends up to a minute there, which a
     user would otherwise take for a hang.  ``stems``: the compiled functions as
     ``submodule.function`` (numba's index file of one is ``submodule.function-LINE.pyXY.nbi``);
-    announced when one of them has none (:func:`_cache_dir`; :func:`compile_seconds`
+    announced when one of them has none (:func:`cache_dir`; :func:`compile_seconds`
     measures what it cost)."""
-    d = _cache_dir()
+    d = cache_dir()
     if all(_has_index(d, stem) for stem in stems):
         return
     if _announced:
