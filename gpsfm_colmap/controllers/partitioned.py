@@ -1,6 +1,7 @@
 """The partitioned component mapper: a component too large for one projective frame.
 
-    partition into overlapping clusters                        processors.partition
+    partition into overlapping clusters (the one with the      processors.partition
+    fewest suspect and planar pairs first)
     -> every cluster as a component of its own                 controllers.component
        (the first here, self-calibrated; the others on an      controllers.cluster_executor,
         executor's workers, each upgraded with the first       controllers.cluster_pool
@@ -27,7 +28,7 @@ from ..estimators.cluster_merge import merge_clusters
 from ..estimators.kernels import set_num_threads
 from ..io.database import write_sanitized_copy
 from ..log import StageTimer, logger, progress
-from ..processors.partition import Cluster, partition_view_graph
+from ..processors.partition import Cluster, calibrating_cluster_first, partition_view_graph
 from ..scene.view_graph import ViewGraph
 from .cluster_executor import ClusterExecutor, ClusterJob, ClusterOutcome, ClusterTask
 from .cluster_pool import ClusterPool
@@ -45,6 +46,8 @@ def reconstruct_partitioned(inputs: ComponentInputs, graph: ViewGraph, plan: Run
     options = plan.options
     with timer("partition"):
         clusters = partition_view_graph(graph, options.partition)
+        if options.calibrate_once:  # (the first cluster calibrates the others)
+            clusters = calibrating_cluster_first(clusters, graph, inputs.down_weighted)
     logger.info("component of %d images cut into %d clusters of %s images (leaves of at most "
                 "%d, %d shared with the neighbours)", graph.n_images, len(clusters),
                 "/".join(str(c.image_ids.size) for c in clusters),

@@ -152,3 +152,23 @@ def _grow(A: sp.csr_matrix, leaf: np.ndarray, extra: int) -> np.ndarray:
     cand = np.flatnonzero(w > 0)
     take = cand[np.argsort(-w[cand], kind="stable")[:extra]]
     return np.concatenate([leaf, take])
+
+
+def calibrating_cluster_first(clusters: list[Cluster], graph: ViewGraph,
+                              suspects: frozenset | set) -> list[Cluster]:
+    """``clusters`` with the one best placed to calibrate the component first: the smallest
+    share of its pairs among the view-graph cleaning's ``suspects`` ((image_id1, image_id2)),
+    then of planar pairs (COLMAP's config 4 and 6), then the partition's order.  A cluster
+    whose triplets contradict many of its pairs, or whose F's are fixed only up to a
+    homography, has a projective frame that no calibration explains as a whole: on the
+    198-image survey the three clusters with at most 18 % suspect and 33 % planar pairs had
+    frames consistent with the true cameras, the five with 45–62 % planar pairs did not."""
+    def score(k: int) -> tuple[float, float, int]:
+        pairs = graph.subgraph(clusters[k].image_ids).pairs
+        n = max(len(pairs), 1)
+        suspect = sum((p.image_id1, p.image_id2) in suspects for p in pairs) / n
+        planar = sum(p.config in (4, 6) for p in pairs) / n
+        return round(suspect, 2), round(planar, 2), k
+
+    first = min(range(len(clusters)), key=score)
+    return [clusters[first]] + [c for k, c in enumerate(clusters) if k != first]
