@@ -117,5 +117,6 @@ def test_a_first_demo_compiles_in_the_background(tmp_path):
     assert not lock.exists(), (tmp_path / "cache" / "gpsfm_warm.log").read_text()[-3000:]
     assert warm(), (tmp_path / "cache" / "gpsfm_warm.log").read_text()[-3000:]
     second = demo()
-    assert "background" not in second.stderr and "compiling" not in second.stderr
+    assert "background" not in second.stderr and "compiling" not in second.stderr, \
+        second.stderr[-2000:]
     assert "compiling" not in second.stdout

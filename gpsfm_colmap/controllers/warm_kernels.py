@@ -15,6 +15,7 @@ import os
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 from ..estimators import kernels
 from ..log import logger
@@ -55,8 +56,14 @@ def compile_in_background_if_cold(default: str = "foreground") -> bool:
         env = {k: v for k, v in os.environ.items() if k != "GPSFM_COMPILE"}
         env.update(GPSFM_COMPILE="foreground", NUMBA_NUM_THREADS="1", OMP_NUM_THREADS="1")
         with open(d / "gpsfm_warm.log", "wb") as log:
-            subprocess.Popen([sys.executable, "-m", f"{__package__}.warm_kernels_child",
-                              str(lock)],
+            # (the child imports this very copy of the package: numba keys its cache by the
+            # kernels' source folder, and ``-m`` from another folder could import another
+            # copy, e.g. a source tree in the current folder beside an installed one)
+            root = str(Path(os.path.abspath(__file__)).parents[2])
+            code = (f"import sys; sys.path.insert(0, {root!r}); "
+                    "from gpsfm_colmap.controllers import warm_kernels_child as c; "
+                    f"sys.exit(c.main({str(lock)!r}))")
+            subprocess.Popen([sys.executable, "-c", code],
                              stdin=subprocess.DEVNULL, stdout=log, stderr=log, env=env,
                              start_new_session=True, close_fds=True, cwd="/")
     except OSError as e:  # (a read-only installation; no process could start): compile here
