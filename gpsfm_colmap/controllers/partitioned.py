@@ -181,14 +181,14 @@ def open_executor(n_clusters: int, inputs: ComponentInputs, graph: ViewGraph,
 def cluster_stage(clusters: list[Cluster], inputs: ComponentInputs, graph: ViewGraph,
                   plan: RunPlan, cluster_timer: StageTimer) -> ClusterStageResult:
     """Every cluster as a component of its own (reconstruct_cluster): the first here while
-    the executor's workers start on the next ones, its principal-point decision for the
-    others, the others on the workers (or here, one after the other), a cluster whose worker
-    died run again here."""
+    the executor's workers start on the next ones, its decision (principal points,
+    calibration) for the others, the others on the workers (or here, one after the other),
+    a cluster whose worker died run again here."""
     K = len(clusters)
     executor = open_executor(K, inputs, graph, plan)
     # A cluster run here (the first; one whose worker died) gets a worker's threads, not all
     # of them: with several threads Ceres and numba sum in an order of their own, so the
-    # first cluster's model and its principal-point decision (for every cluster) would change
+    # first cluster's model and its decision (for every cluster) would change
     # from run to run.  Single-threaded, every cluster's model is the same whoever runs it.
     here = plan if executor is None else plan.with_threads(executor.threads)
     models: list[ModelResult | None] = [None] * K
@@ -198,7 +198,7 @@ def cluster_stage(clusters: list[Cluster], inputs: ComponentInputs, graph: ViewG
         started: set[int] = set()
         if executor is not None:
             # The workers start on clusters 2, 3, ... now; each waits for the first cluster's
-            # principal-point decision before its upgrade choice.
+            # decision before its metric upgrade.
             n = executor.workers
             left = executor.start([ClusterTask(k, clusters[k].image_ids, await_decision=True)
                                    for k in range(1, 1 + n)])
@@ -266,7 +266,7 @@ def cluster_stage(clusters: list[Cluster], inputs: ComponentInputs, graph: ViewG
     if pp_test is None:  # the first cluster with a test (each tested itself)
         pp_test = next((m.principal_points for m in models
                         if m is not None and m.principal_points is not None), None)
-    return ClusterStageResult(models, pp_test, errors, rerun)
+    return ClusterStageResult(models, pp_test, errors, rerun, decision.calibration)
 
 
 #: A camera is calibrated by the first cluster when it has at least this many of its images

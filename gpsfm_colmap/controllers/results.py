@@ -50,6 +50,10 @@ class ClusterStageResult:
     worker_errors: dict[int, str] = field(default_factory=dict)
     #: The clusters run again in this process after their worker died.
     rerun_here: list[int] = field(default_factory=list)
+    #: camera_id -> (p,) the first cluster's cameras, with which the others were upgraded
+    #: (calibrate once; None: each self-calibrated).  Which cluster took them: its
+    #: ``upgrade.candidates[0].method`` starts with "known calibration".
+    calibration: dict[int, np.ndarray] | None = None
 
 
 @dataclass

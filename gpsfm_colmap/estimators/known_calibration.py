@@ -93,18 +93,25 @@ def _rows(Pc: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return M / scale[:, None, None], -c(W) / scale[:, None]
 
 
-def view_errors(Pc: np.ndarray, p: np.ndarray) -> np.ndarray:
-    """(h, n) the RMS deviation from the identity of each image's upgraded calibration for
-    planes ``p`` (h, 3) (``Pc`` (n, 3, 4) canonical, normalised: the known K is I)."""
+def calibration_residuals(Pc: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """(h, n, 5) each image's upgraded calibration against the identity for planes ``p``
+    (h, 3): skew, aspect and the principal point's offset relative to the focal length, and
+    the log of the focal length (``Pc`` (n, 3, 4) canonical, normalised: the known K is I);
+    NaN or inf where a camera degenerates."""
     M = Pc[None, :, :, :3] - Pc[None, :, :, 3:4] * p[:, None, None, :]
     K, _ = rq3(M)
     K = K / K[..., 2:3, 2:3]
     fx, fy = K[..., 0, 0], K[..., 1, 1]
     f = 0.5 * (fx + fy)
     with np.errstate(divide="ignore", invalid="ignore"):
-        r = np.stack([K[..., 0, 1] / f, (fx - fy) / f, K[..., 0, 2] / f, K[..., 1, 2] / f,
-                      np.log(np.abs(f))], axis=-1)
-        e = np.sqrt(np.mean(r ** 2, axis=-1))
+        return np.stack([K[..., 0, 1] / f, (fx - fy) / f, K[..., 0, 2] / f, K[..., 1, 2] / f,
+                         np.log(np.abs(f))], axis=-1)
+
+
+def view_errors(Pc: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """(h, n) the RMS of :func:`calibration_residuals` per image (inf where not finite)."""
+    with np.errstate(invalid="ignore", over="ignore"):
+        e = np.sqrt(np.mean(calibration_residuals(Pc, p) ** 2, axis=-1))
     return np.where(np.isfinite(e), e, np.inf)
 
 
@@ -164,14 +171,8 @@ def upgrade_with_calibration(
     p0 = planes[best]
     agree = err[best] <= opt.max_view_error
 
-    def residuals(p):
-        Mi = Pc[agree][:, :, :3] - Pc[agree][:, :, 3:4] * p[None, None, :]
-        Ki, _ = rq3(Mi)
-        Ki = Ki / Ki[:, 2:3, 2:3]
-        fx, fy = Ki[:, 0, 0], Ki[:, 1, 1]
-        f = 0.5 * (fx + fy)
-        r = np.concatenate([Ki[:, 0, 1] / f, (fx - fy) / f, Ki[:, 0, 2] / f, Ki[:, 1, 2] / f,
-                            np.log(np.abs(f))])
+    def residuals(p):  # (one residual kind after the other, each over the images)
+        r = calibration_residuals(Pc[agree], p[None])[0].T.ravel()
         return np.where(np.isfinite(r), r, 1e3)
 
     p = p0

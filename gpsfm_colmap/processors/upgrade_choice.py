@@ -109,9 +109,6 @@ def consistent_block_stage(problem: ComponentProblem, proj, data: DatabaseData,
     other views unplaced: the metric stage places them by absolute pose); None when no block
     of ``calibration_blocks.min_fraction`` of the views is consistent."""
     reg = np.flatnonzero(proj.registered)
-    co = problem.core_obs
-    C = covisibility(problem.obs_view[co], problem.core_index[problem.tracks.obs_track[co]],
-                     len(problem.image_ids))
 
     def calibrate(views: np.ndarray):
         with _QuietSelfCalibration():  # the blocks that fail say nothing new
@@ -122,10 +119,7 @@ def consistent_block_stage(problem: ComponentProblem, proj, data: DatabaseData,
                 logger.debug("block of %d views: self-calibration failed (%s)", len(views), e)
                 return None
 
-    enough = max(options.min_model_size,
-                 int(np.ceil(options.calibration_blocks.min_fraction * len(reg))))
-    block, block_sc = largest_consistent_block(C, reg, calibrate, options.calibration_blocks,
-                                               enough=enough)
+    block, block_sc, enough = _largest_block(problem, reg, calibrate, options)
     if block is None or len(block) < enough:
         logger.info("no block of %.0f %% of the images self-calibrates consistently (largest "
                     "%d of %d)", 100 * options.calibration_blocks.min_fraction,
@@ -136,12 +130,46 @@ def consistent_block_stage(problem: ComponentProblem, proj, data: DatabaseData,
                 "pose on its points", len(block), len(reg),
                 ", ".join(f"{f:.1f}" for f in block_sc.focal if np.isfinite(f)),
                 len(reg) - len(block))
+    return block_sc, only_views(proj, block, "outside the largest block of images that "
+                                "self-calibrates consistently")
+
+
+def _largest_block(problem: ComponentProblem, reg: np.ndarray, calibrate,
+                   options: UpgradeChoiceOptions):
+    """processors.calibration_blocks' search over the registered views ``reg`` with
+    ``calibrate`` (views -> a result with ``reliable``, or None), co-visibility from the core
+    tracks; returns ``(block, its result, the size that is enough)``."""
+    co = problem.core_obs
+    C = covisibility(problem.obs_view[co], problem.core_index[problem.tracks.obs_track[co]],
+                     len(problem.image_ids))
+    enough = max(options.min_model_size,
+                 int(np.ceil(options.calibration_blocks.min_fraction * len(reg))))
+    block, result = largest_consistent_block(C, reg, calibrate, options.calibration_blocks,
+                                             enough=enough)
+    return block, result, enough
+
+
+def only_views(proj, views: np.ndarray, why: str):
+    """``proj`` (a ProjectiveResult) with only ``views`` registered; its other registered
+    views unplaced, for ``why`` (the metric stage places them by absolute pose)."""
     registered = np.zeros_like(proj.registered)
-    registered[block] = True
+    registered[views] = True
     unplaced = dict(proj.unplaced)
-    unplaced.update({int(v): "outside the largest block of images that self-calibrates "
-                     "consistently" for v in reg if not registered[v]})
-    return block_sc, dataclasses.replace(proj, registered=registered, unplaced=unplaced)
+    unplaced.update({int(v): why for v in np.flatnonzero(proj.registered)
+                     if not registered[v]})
+    return dataclasses.replace(proj, registered=registered, unplaced=unplaced)
+
+
+def core_observations_among(problem: ComponentProblem, views: np.ndarray
+                            ) -> tuple[np.ndarray, np.ndarray]:
+    """The core observations among ``views`` (b,) sorted view indices, as (index into
+    ``views`` (o,), core point index (o,)): what the upgrades test cheirality on."""
+    pos = np.full(len(problem.image_ids), -1)
+    pos[views] = np.arange(len(views))
+    co = problem.core_obs
+    ov = problem.obs_view[co]
+    inside = pos[ov] >= 0
+    return pos[ov][inside], problem.core_index[problem.tracks.obs_track[co]][inside]
 
 
 class _QuietSelfCalibration:
@@ -166,16 +194,11 @@ def self_calibrate_views(problem: ComponentProblem, proj, data: DatabaseData,
         mean_focal_length(data.cameras[c]) if data.cameras[c].has_prior_focal_length and
         data.cameras[c].model_known else np.nan for c in uniq_cams
     ])
-    pos = np.full(len(problem.image_ids), -1)
-    pos[views] = np.arange(len(views))
-    co = problem.core_obs
-    ov = problem.obs_view[co]
-    inside = pos[ov] >= 0
+    obs_image, obs_point = core_observations_among(problem, views)
     return self_calibrate(
         proj.P[views], proj.X, principal_points=pps, image_sizes=problem.sizes[views],
         camera_index=cam_index, focal_prior=focal_prior, options=options.self_calibration,
-        obs_image_index=pos[ov][inside],
-        obs_point_index=problem.core_index[problem.tracks.obs_track[co]][inside],
+        obs_image_index=obs_image, obs_point_index=obs_point,
     )
 
 
@@ -308,13 +331,7 @@ def calibrated_upgrade(problem: ComponentProblem, proj, data: DatabaseData,
     if up.consistent.sum() >= max(options.min_model_size, 0.5 * n):
         return _judged(problem, proj, data, "known calibration", reg[up.consistent], up, K_all,
                        calibration, options)
-    co = problem.core_obs
-    C = covisibility(problem.obs_view[co], problem.core_index[problem.tracks.obs_track[co]],
-                     len(problem.image_ids))
-    enough = max(options.min_model_size,
-                 int(np.ceil(options.calibration_blocks.min_fraction * n)))
-    block, up_block = largest_consistent_block(C, reg, upgrade, options.calibration_blocks,
-                                               enough=enough)
+    block, up_block, enough = _largest_block(problem, reg, upgrade, options)
     if block is None or len(block) < enough:
         logger.info("upgrade with the component's calibration: no block of %.0f %% of the "
                     "images agrees with it (largest %d of %d)",
@@ -332,14 +349,8 @@ def _judged(problem: ComponentProblem, proj, data: DatabaseData, method: str,
     """The upgrade ``up`` of ``views`` (the others left to be placed by absolute pose) judged
     on the core tracks (judge_candidate) as an UpgradeChoice."""
     reg = np.flatnonzero(proj.registered)
-    p = proj
-    if views.size < reg.size:
-        registered = np.zeros_like(proj.registered)
-        registered[views] = True
-        unplaced = dict(proj.unplaced)
-        unplaced.update({int(v): "its projective camera disagrees with the component's "
-                         "calibration" for v in reg if not registered[v]})
-        p = dataclasses.replace(proj, registered=registered, unplaced=unplaced)
+    p = proj if views.size == reg.size else only_views(
+        proj, views, "its projective camera disagrees with the component's calibration")
     at = np.searchsorted(up.views, views)
     c, rec, pre, (K, R, t) = judge_candidate(problem, p, data, method, K_all[views],
                                              up.R[at], up.t[at], options,
@@ -374,13 +385,8 @@ def _calibrated_views(problem: ComponentProblem, proj, K_all: np.ndarray, views:
                       options: UpgradeChoiceOptions) -> _CalibratedViews:
     """The upgrade of ``views`` (b,) sorted view indices with their known K (``K_all`` (n, 3,
     3)), with the core observations among them (for cheirality)."""
-    pos = np.full(len(problem.image_ids), -1)
-    pos[views] = np.arange(len(views))
-    co = problem.core_obs
-    ov = problem.obs_view[co]
-    inside = pos[ov] >= 0
-    up = upgrade_with_calibration(
-        proj.P[views], proj.X, K_all[views], options.known_calibration,
-        obs_image_index=pos[ov][inside],
-        obs_point_index=problem.core_index[problem.tracks.obs_track[co]][inside])
+    obs_image, obs_point = core_observations_among(problem, views)
+    up = upgrade_with_calibration(proj.P[views], proj.X, K_all[views],
+                                  options.known_calibration, obs_image_index=obs_image,
+                                  obs_point_index=obs_point)
     return _CalibratedViews(np.asarray(views), up.R, up.t, up.consistent)
