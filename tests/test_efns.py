@@ -344,6 +344,36 @@ def test_threads_give_the_same_estimates():
     assert [a.cost_px2 for a in i1] == [b.cost_px2 for b in i2]
 
 
+
+def test_numpy_route_keeps_blas_on_one_thread(monkeypatch):
+    """The numpy route's (9, 9) stacks run with OpenBLAS on one thread, with one EFNS thread as
+    with several: OpenBLAS's own threads only spin on them, and beside a busy core (the
+    first run's background compile) that made the demo's EFNS 6x slower (4.7 s → 29.6 s)."""
+    from gpsfm_colmap.estimators.linalg import BLASThreads, _openblas_thread_controls
+
+    controls = _openblas_thread_controls()
+    if not controls:
+        pytest.skip("no OpenBLAS thread control in this process")
+    seen: list[int] = []
+    eigh = np.linalg.eigh
+
+    def counting_eigh(a):
+        seen.append(int(controls[0][0]()))
+        return eigh(a)
+
+    monkeypatch.setattr(efns_numpy.np.linalg, "eigh", counting_eigh)
+    rng = np.random.default_rng(3)
+    pairs = [two_view_scene(rng, n=n) for n in (40, 80)]
+    xs1 = [x1 + rng.normal(0, 0.5, x1.shape) for x1, _, _ in pairs]
+    xs2 = [x2 + rng.normal(0, 0.5, x2.shape) for _, x2, _ in pairs]
+    for threads in (1, 2):
+        seen.clear()
+        with BLASThreads(2):
+            efns_numpy.solve_numpy(xs1, xs2, [None, None], EFNSOptions(num_threads=threads))
+            after = int(controls[0][0]())
+        assert seen and set(seen) == {1}, (threads, set(seen))
+        assert after == 2   # restored after the solve
+
 # ---------------------------------------------------------------------------------------------
 # the compiled (numba) route against the numpy route (the reference)
 

@@ -290,7 +290,9 @@ def solve_numpy(x1s, x2s, F_inits, opts: EFNSOptions):
     chunks = [idx_valid[ch] for ch in _chunks(sizes[idx_valid], opts.max_chunk_points)]
     threads = min(len(chunks), (os.cpu_count() or 1) if opts.num_threads <= 0
                   else opts.num_threads)
-    with SingleThreadedBLAS(threads > 1):
+    # tiny (9, 9) stacks: BLAS's own threads only spin (see SingleThreadedBLAS), one thread
+    # or several
+    with SingleThreadedBLAS():
         if threads > 1:  # chunks write disjoint rows of Fs / infos
             with ThreadPoolExecutor(threads, thread_name_prefix="efns") as pool:
                 jobs = [pool.submit(_solve_chunk, ks, norm, Fgiven, Fs, infos, opts)
