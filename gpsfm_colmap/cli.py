@@ -229,7 +229,11 @@ _CLI_OPTIONS: list[tuple[str, str, str]] = [
      "images each cluster shares with its neighbours (the merge aligns by them)"),
     ("calibrate_once", "calibrate_once",
      "calibrate a partitioned component once: the first cluster self-calibrates, the others "
-     "are upgraded with its cameras (0: every cluster self-calibrates)"),
+     "are upgraded with its cameras, or with the focal-length priors where every camera has "
+     "one (0: every cluster self-calibrates)"),
+    ("calibrated_planar_pairs", "calibrated_pairs.enabled",
+     "a cluster whose frame the decided calibration does not explain is built again with its "
+     "planar pairs' F from their essential matrix"),
     ("remove_suspect_pairs", "remove_suspect_pairs",
      "remove the suspect pairs everywhere (tracks and BA too) instead of down-weighting them"),
     ("verify", "verify",

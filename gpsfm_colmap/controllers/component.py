@@ -19,6 +19,7 @@ from typing import Callable
 
 import numpy as np
 
+from ..estimators.calibrated_pairs import CalibratedPairsOptions, calibrated_fundamental
 from ..log import StageTimer, logger
 from ..processors.principal_points import principal_point_stage
 from ..processors.upgrade_choice import (
@@ -110,6 +111,9 @@ def reconstruct_frame(problem: ComponentProblem, projective_options: ProjectiveO
         with timer("upgrade with the calibration"):
             choice = calibrated_upgrade(problem, proj, data, plan.calibration,
                                         options.upgrade_choice(plan.metric_ba()))
+        if not _explains_all(choice) and options.calibrated_pairs.enabled:
+            problem, proj, choice = _with_calibrated_pairs(
+                problem, proj, choice, projective_options, graph, inputs, plan, timer)
         if choice is None or not choice.explains_core:
             logger.warning("the component's calibration does not explain this part of it; it "
                            "self-calibrates on its own")
@@ -144,6 +148,86 @@ def reconstruct_frame(problem: ComponentProblem, projective_options: ProjectiveO
         return None
     m.projective, m.self_calibration, m.upgrade, m.principal_points = proj, sc, choice, pp_test
     return m
+
+
+def _explains_all(choice) -> bool:
+    """An upgrade with the calibration that explains the core tracks with every view."""
+    return choice is not None and choice.explains_core and choice.projective is None
+
+
+def _with_calibrated_pairs(problem: ComponentProblem, proj: ProjectiveResult, choice,
+                           projective_options: ProjectiveOptions, graph: ViewGraph,
+                           inputs: ComponentInputs, plan: RunPlan, timer: StageTimer):
+    """The projective frame built again with the planar pairs' F from their essential matrix
+    under the decided calibration (estimators.calibrated_pairs) and upgraded with it; the
+    better of the two upgrades (every view explained first, then the most views, then the
+    share of the core observations) with its problem and frame."""
+    options = plan.options
+    with timer("projective reconstruction"):
+        rebuilt = calibrated_problem(problem, graph, inputs, plan.calibration,
+                                     options.calibrated_pairs, options.seed)
+        if rebuilt is None:
+            return problem, proj, choice
+        proj2 = projective_stage(rebuilt, projective_options)
+    if proj2.registered.sum() < options.min_model_size:
+        return problem, proj, choice
+    with timer("upgrade with the calibration"):
+        choice2 = calibrated_upgrade(rebuilt, proj2, inputs.data, plan.calibration,
+                                     options.upgrade_choice(plan.metric_ba()))
+
+    def merit(c, frame: ProjectiveResult) -> tuple:
+        if c is None:
+            return (False, -1, -1.0)
+        upgraded = frame if c.projective is None else c.projective  # (a block: its views)
+        return (bool(c.explains_core), int(upgraded.registered.sum()),
+                c.candidates[0].explained / max(c.candidates[0].core_observations, 1))
+
+    better = merit(choice2, proj2) > merit(choice, proj)
+    logger.info("the frame built again with its planar pairs' F from their essential matrix: "
+                "%s (%s)", "kept" if better else "not kept", "every view explained"
+                if _explains_all(choice2) else "not every view explained")
+    return (rebuilt, proj2, choice2) if better else (problem, proj, choice)
+
+
+def calibrated_problem(problem: ComponentProblem, graph: ViewGraph, inputs: ComponentInputs,
+                       calibration: dict[int, np.ndarray], options: CalibratedPairsOptions,
+                       seed: int = 0) -> ComponentProblem | None:
+    """``problem`` with the F of each pair of a configuration in ``options.configs`` from its
+    essential matrix under ``calibration`` (camera_id -> (p,) parameters), estimated on the
+    pair's inlier matches; None when no pair's F changed (none such, a camera without a
+    calibration, RANSAC found none)."""
+    import pycolmap
+
+    data = inputs.data
+    index = {int(i): k for k, i in enumerate(problem.image_ids)}
+    cameras = {}
+    for c, params in calibration.items():
+        cam = data.cameras.get(int(c))
+        if cam is not None and cam.model_known:
+            cameras[int(c)] = pycolmap.Camera(model=cam.model, width=cam.width,
+                                              height=cam.height, params=params)
+    F_hat = dict(problem.F_hat)
+    changed = 0
+    for p in graph.pairs:
+        if p.config not in options.configs:
+            continue
+        c1 = cameras.get(int(data.images[p.image_id1].camera_id))
+        c2 = cameras.get(int(data.images[p.image_id2].camera_id))
+        if c1 is None or c2 is None:
+            continue
+        m = p.matches.astype(np.intp)
+        F = calibrated_fundamental(data.keypoints[p.image_id1][m[:, 0]],
+                                   data.keypoints[p.image_id2][m[:, 1]], c1, c2, options,
+                                   seed=int(seed) * 1000003 + p.pair_id)
+        if F is None:
+            continue
+        key = (index[p.image_id1], index[p.image_id2])
+        F_paper = F.T  # the paper's x_iᵀ F_ij x_j = 0; COLMAP's F of (id1, id2) is F_{id2 id1}
+        old = F_hat[key]
+        F_hat[key] = (F_paper if np.sum(F_paper * old) >= 0 else -F_paper) * np.linalg.norm(old)
+        changed += 1
+    logger.info("%d planar pairs' F from their essential matrix under the calibration", changed)
+    return dataclasses.replace(problem, F_hat=F_hat) if changed else None
 
 
 def agreement(m: ModelResult) -> float:

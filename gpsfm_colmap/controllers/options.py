@@ -8,6 +8,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 
 from ..errors import UserError
+from ..estimators.calibrated_pairs import CalibratedPairsOptions
 from ..estimators.cluster_merge import ClusterMergeOptions
 from ..estimators.efns import EFNSOptions
 from ..estimators.known_calibration import KnownCalibrationOptions
@@ -69,9 +70,15 @@ class MapperOptions:
     #: (estimators.known_calibration: no focal search, no candidate BAs, the intrinsics held
     #: in its metric BA) — a cluster the calibration does not explain self-calibrates on its
     #: own.  The merged model refines the intrinsics once.  False: every cluster
-    #: self-calibrates.
+    #: self-calibrates.  Where every camera has a focal-length prior (EXIF) the priors are the
+    #: calibration, and the first cluster is upgraded with them too.
     calibrate_once: bool = True
     known_calibration: KnownCalibrationOptions = field(default_factory=KnownCalibrationOptions)
+    #: A cluster under a decided calibration whose projective frame the calibration does not
+    #: explain in full (a frame bent by ill-conditioned F's of near-planar pairs) is built
+    #: again with those pairs' F from their essential matrix (estimators.calibrated_pairs),
+    #: and the better upgrade of the two is kept.
+    calibrated_pairs: CalibratedPairsOptions = field(default_factory=CalibratedPairsOptions)
     cluster_merge: ClusterMergeOptions = field(default_factory=ClusterMergeOptions)
     #: Ceres' relative function tolerance 1e-3: the metric BA starts from cameras already
     #: refined on the core tracks, and 1e-3 gives the same rotations and focal lengths as 1e-6

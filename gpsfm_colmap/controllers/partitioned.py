@@ -194,20 +194,30 @@ def cluster_stage(clusters: list[Cluster], inputs: ComponentInputs, graph: ViewG
     models: list[ModelResult | None] = [None] * K
     errors: dict[int, str] = {}
     rerun: list[int] = []
+    # Focal-length priors for every camera (EXIF): the calibration is decided before any
+    # cluster runs, and every cluster, the first too, is upgraded with it.
+    prior = prior_calibration(inputs, graph, plan)
+    if prior is not None:
+        logger.info("calibrated once from the database's focal-length priors: every cluster "
+                    "is upgraded with them (%s)", calibration_text(prior, inputs))
+        here = here.under(ClusterDecision(None, prior))
     try:
         started: set[int] = set()
         if executor is not None:
             # The workers start on clusters 2, 3, ... now; each waits for the first cluster's
-            # decision before its metric upgrade.
+            # decision before its metric upgrade (none to wait for with the priors).
             n = executor.workers
-            left = executor.start([ClusterTask(k, clusters[k].image_ids, await_decision=True)
-                                   for k in range(1, 1 + n)])
+            left = executor.start([
+                ClusterTask(k, clusters[k].image_ids, await_decision=True) if prior is None
+                else ClusterTask(k, clusters[k].image_ids, ClusterDecision(None, prior))
+                for k in range(1, 1 + n)])
             started = set(range(1, 1 + n)) - {t.k for t in left}
         models[0] = reconstruct_cluster(0, clusters[0].image_ids, K, inputs, graph, here,
                                         cluster_timer)
         pp_test = models[0].principal_points if models[0] is not None else None
-        decision = ClusterDecision(pp_test, first_calibration(models[0], plan))
-        if decision.calibration is not None:
+        decision = ClusterDecision(pp_test, prior if prior is not None
+                                   else first_calibration(models[0], plan))
+        if decision.calibration is not None and prior is None:
             logger.info("calibrated once: the other clusters are upgraded with cluster 1's "
                         "cameras (%s)", calibration_text(decision.calibration, inputs))
         if executor is not None:
@@ -289,6 +299,23 @@ def first_calibration(m: ModelResult | None, plan: RunPlan) -> dict[int, np.ndar
         count[c] = count.get(c, 0) + 1
     return {c: np.array(rec.cameras[c].params, dtype=float) for c in sorted(count)
             if count[c] >= CALIBRATION_MIN_IMAGES} or None
+
+
+def prior_calibration(inputs: ComponentInputs, graph: ViewGraph,
+                      plan: RunPlan) -> dict[int, np.ndarray] | None:
+    """The component's calibration from the database (camera_id -> (p,) its parameters) when
+    every camera of ``graph``'s images has a focal-length prior (EXIF), else None (or with
+    ``calibrate_once`` off).  A prior that does not fit a cluster's projective frame is
+    refused there like any calibration: that cluster self-calibrates
+    (controllers.component.reconstruct_frame)."""
+    if not plan.options.calibrate_once:
+        return None
+    data = inputs.data
+    cams = sorted({int(data.images[int(i)].camera_id) for i in graph.image_ids})
+    if not all(data.cameras[c].has_prior_focal_length and data.cameras[c].model_known
+               for c in cams):
+        return None
+    return {c: np.array(data.cameras[c].params, dtype=float) for c in cams}
 
 
 def calibration_text(calibration: dict[int, np.ndarray], inputs: ComponentInputs) -> str:

@@ -61,6 +61,10 @@ class SurveyConfig:
     focal: float = 1000.0
     k1: float = 0.0
     focal_prior: bool = False       #: write the (EXIF-like, 1 % off) focal with the prior flag
+    #: With ``focal_prior``: verify the pairs as COLMAP's matchers do for cameras with a focal
+    #: prior (pycolmap.estimate_calibrated_two_view_geometry: config CALIBRATED, E and F, the
+    #: relative pose), which GLOMAP needs to be right (its relative poses come from them).
+    calibrated_pairs: bool = False
     # flight
     altitude: float = 100.0
     tilt_deg: float = 25.0
@@ -461,6 +465,9 @@ def _verify_chunk(idx: list[int]) -> list:
         p1 = sv.keypoints[i][m[:, 0]]
         p2 = sv.keypoints[j][m[:, 1]]
         ransac.random_seed = (cfg.seed * 1000003 + k) % 2**31
+        if cfg.calibrated_pairs:
+            out.append(_calibrated_geometry(p1, p2, ransac, _VERIFY_STATE["camera"], cfg))
+            continue
         res = pycolmap.estimate_fundamental_matrix(p1, p2, ransac)
         if res is None or int(res["num_inliers"]) < cfg.min_num_inliers:
             out.append(None)
@@ -475,9 +482,31 @@ def _verify_chunk(idx: list[int]) -> list:
     return out
 
 
-def verify_pairs(sv: Survey, raw: list, jobs: int = 1) -> list:
-    """Per raw pair: None (fewer than min_num_inliers) or (inlier mask, F, config)."""
-    _VERIFY_STATE.update(sv=sv, raw=raw)
+def _calibrated_geometry(p1: np.ndarray, p2: np.ndarray, ransac, camera, cfg: SurveyConfig):
+    """(inlier mask, F, config, E, cam2_from_cam1) of one pair's matched points p1, p2 (m, 2)
+    as COLMAP's matcher verifies a pair of cameras with a focal prior, or None."""
+    import pycolmap
+
+    opts = pycolmap.TwoViewGeometryOptions()
+    opts.ransac = ransac
+    opts.min_num_inliers = cfg.min_num_inliers
+    opts.compute_relative_pose = True
+    idx = np.repeat(np.arange(len(p1), dtype=np.uint32)[:, None], 2, axis=1)
+    g = pycolmap.estimate_calibrated_two_view_geometry(camera, p1, camera, p2, idx, opts)
+    config = int(g.config)
+    inl = np.asarray(g.inlier_matches, np.int64).reshape(-1, 2)
+    if config in (0, 1) or len(inl) < cfg.min_num_inliers:  # UNDEFINED, DEGENERATE
+        return None
+    mask = np.zeros(len(p1), bool)
+    mask[inl[:, 0]] = True
+    return mask, np.asarray(g.F, np.float64), config, np.asarray(g.E, np.float64), \
+        g.cam2_from_cam1
+
+
+def verify_pairs(sv: Survey, raw: list, jobs: int = 1, camera=None) -> list:
+    """Per raw pair: None (fewer than min_num_inliers) or (inlier mask, F, config[, E,
+    cam2_from_cam1]: ``cfg.calibrated_pairs``, with the database ``camera``)."""
+    _VERIFY_STATE.update(sv=sv, raw=raw, camera=camera)
     try:
         idx = list(range(len(raw)))
         if jobs <= 1 or len(raw) < 64:
@@ -525,7 +554,11 @@ def make_survey(cfg: SurveyConfig, database_path: str | Path, gt_path: str | Pat
         db_params, prior = [1.2 * max(cfg.width, cfg.height), cfg.width / 2.0,
                             cfg.height / 2.0, 0.0], False
 
-    verified = verify_pairs(sv, raw, jobs)
+    if cfg.calibrated_pairs and not cfg.focal_prior:
+        raise ValueError("calibrated_pairs needs focal_prior (COLMAP verifies a pair as "
+                         "calibrated only for cameras with a focal prior)")
+    verified = verify_pairs(sv, raw, jobs, pycolmap.Camera(
+        model=cam_model, width=cfg.width, height=cfg.height, params=db_params))
     t_verify = time.perf_counter() - t0 - t_sim - t_match
 
     rng = np.random.default_rng(cfg.seed + 3)
@@ -568,13 +601,15 @@ def make_survey(cfg: SurveyConfig, database_path: str | Path, gt_path: str | Pat
             n_true_raw += n_true
             tvg = pycolmap.TwoViewGeometry()
             if ver is not None:
-                mask, F, config = ver
+                mask, F, config = ver[:3]
                 inl = m[mask]
                 tvg.config = pycolmap.TwoViewGeometryConfiguration(config)
                 tvg.F = F
+                if len(ver) > 3:  # calibrated: E and the relative pose, as COLMAP stores them
+                    tvg.E, tvg.cam2_from_cam1 = ver[3], ver[4]
                 tvg.inlier_matches = np.ascontiguousarray(inl, np.uint32)
                 n_verified += 1
-                n_planar += config == 6
+                n_planar += config in (4, 5, 6)
                 n_inl += len(inl)
                 pi, pj = sv.point_of_kp[i][inl[:, 0]], sv.point_of_kp[j][inl[:, 1]]
                 n_inl_true += int(((pi == pj) & (pi >= 0)).sum())

@@ -169,6 +169,11 @@ def main(argv=None) -> int:
     ap.add_argument("--points_per_image", type=int, default=None)
     ap.add_argument("--focal_prior", action="store_true",
                     help="database camera with an EXIF-like focal (1 %% off) and the prior flag")
+    ap.add_argument("--priors", action="store_true",
+                    help="--focal_prior, and the pairs verified as COLMAP's matchers verify "
+                         "cameras with a prior (config CALIBRATED: E, F and the relative pose, "
+                         "from pycolmap.estimate_calibrated_two_view_geometry), as GLOMAP needs "
+                         "them; every mapper runs on them")
     ap.add_argument("--no_descriptors", action="store_true",
                     help="leave the descriptors table empty (a smaller database)")
     ap.add_argument("--no_planar_check", action="store_true",
@@ -203,13 +208,15 @@ def main(argv=None) -> int:
     rows, all_results = [], []
     try:
         for seed, n in ((s, n) for s in args.seed for n in args.images):
-            tag = f"{'strip' if args.strip else 'grid'}_N{n}_s{seed}"
+            tag = f"{'strip' if args.strip else 'grid'}_N{n}_s{seed}" + (
+                "_priors" if args.priors else "")
             work = root / tag
             if work.exists():
                 shutil.rmtree(work)
             work.mkdir(parents=True)
             cfg = SurveyConfig(n_images=n, strip=args.strip, seed=seed,
-                               focal_prior=args.focal_prior,
+                               focal_prior=args.focal_prior or args.priors,
+                               calibrated_pairs=args.priors,
                                descriptors=not args.no_descriptors,
                                planar_check=not args.no_planar_check)
             for k in ("tilt_direction", "tilt_deg", "altitude", "points_per_image"):
