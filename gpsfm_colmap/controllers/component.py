@@ -23,6 +23,7 @@ from ..estimators.calibrated_pairs import CalibratedPairsOptions, calibrated_fun
 from ..log import StageTimer, logger
 from ..processors.principal_points import principal_point_stage
 from ..processors.upgrade_choice import (
+    calibrated_cameras,
     calibrated_upgrade,
     choose_upgrade,
     self_calibration_stage,
@@ -163,15 +164,14 @@ def _with_calibrated_pairs(problem: ComponentProblem, proj: ProjectiveResult, ch
     better of the two upgrades (every view explained first, then the most views, then the
     share of the core observations) with its problem and frame."""
     options = plan.options
-    with timer("projective reconstruction"):
+    with timer("rebuild with calibrated planar pairs"):
         rebuilt = calibrated_problem(problem, graph, inputs, plan.calibration,
                                      options.calibrated_pairs, options.seed)
         if rebuilt is None:
             return problem, proj, choice
         proj2 = projective_stage(rebuilt, projective_options)
-    if proj2.registered.sum() < options.min_model_size:
-        return problem, proj, choice
-    with timer("upgrade with the calibration"):
+        if proj2.registered.sum() < options.min_model_size:
+            return problem, proj, choice
         choice2 = calibrated_upgrade(rebuilt, proj2, inputs.data, plan.calibration,
                                      options.upgrade_choice(plan.metric_ba()))
 
@@ -196,16 +196,9 @@ def calibrated_problem(problem: ComponentProblem, graph: ViewGraph, inputs: Comp
     essential matrix under ``calibration`` (camera_id -> (p,) parameters), estimated on the
     pair's inlier matches; None when no pair's F changed (none such, a camera without a
     calibration, RANSAC found none)."""
-    import pycolmap
-
     data = inputs.data
     index = {int(i): k for k, i in enumerate(problem.image_ids)}
-    cameras = {}
-    for c, params in calibration.items():
-        cam = data.cameras.get(int(c))
-        if cam is not None and cam.model_known:
-            cameras[int(c)] = pycolmap.Camera(model=cam.model, width=cam.width,
-                                              height=cam.height, params=params)
+    cameras = calibrated_cameras(data, calibration)
     F_hat = dict(problem.F_hat)
     changed = 0
     for p in graph.pairs:

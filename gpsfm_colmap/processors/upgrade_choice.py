@@ -282,18 +282,26 @@ def choose_upgrade(problem: ComponentProblem, proj, sc, data: DatabaseData,
     return choice
 
 
+def calibrated_cameras(data: DatabaseData, calibration: dict[int, np.ndarray]) -> dict:
+    """camera_id -> pycolmap.Camera of the database camera's model with the parameters of
+    ``calibration`` (camera_id -> (p,)), for the cameras the database knows the model of."""
+    import pycolmap
+
+    out = {}
+    for camera_id, params in calibration.items():
+        c = data.cameras.get(int(camera_id))
+        if c is not None and c.model_known:
+            out[int(camera_id)] = pycolmap.Camera(model=c.model, width=c.width,
+                                                  height=c.height, params=params)
+    return out
+
+
 def calibration_matrices(problem: ComponentProblem, data: DatabaseData,
                          calibration: dict[int, np.ndarray]) -> np.ndarray | None:
     """(n, 3, 3) the calibration of every view of ``problem`` from ``calibration`` (camera_id
     -> (p,) COLMAP parameters of the camera's model), or None when a view's camera has none."""
-    import pycolmap
-
-    K = {}
-    for camera_id, params in calibration.items():
-        c = data.cameras.get(int(camera_id))
-        if c is not None and c.model_known:
-            K[int(camera_id)] = pycolmap.Camera(model=c.model, width=c.width, height=c.height,
-                                                params=params).calibration_matrix()
+    K = {c: cam.calibration_matrix()
+         for c, cam in calibrated_cameras(data, calibration).items()}
     cams = [data.images[int(i)].camera_id for i in problem.image_ids]
     if any(c not in K for c in cams):
         return None
