@@ -248,13 +248,14 @@ _CLI_OPTIONS: list[tuple[str, str, str]] = [
     ("seed", "seed", "random seed"),
     ("num_threads", "num_threads", "threads (-1: all cores)"),
     ("cluster_workers", "cluster_workers",
-     "worker processes for a partitioned component's clusters (0: one per thread; 1: none)"),
+     "worker processes (a local Dask cluster) for a partitioned component's clusters "
+     "(0: one per thread; 1: none)"),
     ("cluster_timeout_s", "cluster_timeout_s",
      "a cluster whose worker has not answered within this many seconds is given up "
      "(0: no limit)"),
     ("scheduler_address", "scheduler_address",
-     "run a partitioned component's clusters on this Dask scheduler (tcp://HOST:PORT) "
-     "instead of worker processes here"),
+     "run a partitioned component's clusters on this running Dask scheduler "
+     "(tcp://HOST:PORT) instead of a local Dask cluster"),
 ]
 
 

@@ -151,13 +151,23 @@ def test_a_worker_killed_mid_run_costs_only_its_tasks(scene, cluster, tmp_path):
     p = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
     # once the clusters are on the workers (the first runs here meanwhile), one worker dies
     deadline = time.monotonic() + 120
-    while "clusters on the Dask scheduler" not in (tmp_path / "mapper.log").read_text():
+    while "on the Dask scheduler" not in (tmp_path / "mapper.log").read_text():
         assert p.poll() is None and time.monotonic() < deadline, \
             (tmp_path / "mapper.log").read_text()[-3000:]
         time.sleep(0.2)
-    time.sleep(1.0)
+    from distributed import Client
+
+    from gpsfm_colmap.controllers.cluster_dask import START_TOPIC
+
+    with Client(cluster.address, set_as_default=False) as c:  # (each cluster logs its start)
+        while len(c.get_events(START_TOPIC)) < 2:
+            assert p.poll() is None and time.monotonic() < deadline
+            time.sleep(0.1)
     cluster.kill_worker(0)
     assert p.wait(timeout=300) == 0, (tmp_path / "mapper.log").read_text()[-3000:]
+    text = (tmp_path / "mapper.log").read_text()
+    # (the killed worker held a cluster: Dask ran it again, and the summary says which)
+    assert "its worker was lost, run again on another worker" in text, text[-3000:]
     import pycolmap
 
     rec = pycolmap.Reconstruction(str(out / "0"))

@@ -3,6 +3,10 @@
 from __future__ import annotations
 
 import importlib.util
+import os
+import tempfile
+import time
+from pathlib import Path
 
 import numpy as np
 import pycolmap
@@ -393,8 +397,8 @@ def test_clusters_are_the_same_from_run_to_run(partitioned_run, monkeypatch):
 
 def _empty_job(n_clusters: int):
     """A job without data: each of its clusters fails at once, without an error (a cluster
-    that gives no model), so that only the pool's own behaviour is tested."""
-    from gpsfm_colmap.controllers.cluster_pool import ClusterJob
+    that gives no model), so that only the executor's own behaviour is tested."""
+    from gpsfm_colmap.controllers.cluster_executor import ClusterJob
     from gpsfm_colmap.controllers.finish import ComponentInputs
     from gpsfm_colmap.controllers.mapper import MapperOptions
 
@@ -402,62 +406,131 @@ def _empty_job(n_clusters: int):
                       n_clusters)
 
 
-def test_pool_survives_a_dead_worker():
-    """A worker that dies costs its cluster only; the others run on the remaining worker."""
-    from gpsfm_colmap.controllers.cluster_pool import ClusterPool, ClusterTask
+def _local_executor(n_workers: int, job):
+    """A local Dask cluster of ``n_workers`` worker processes and the executor on it, with
+    every worker connected and the job's data on them."""
+    from gpsfm_colmap.controllers.cluster_dask import DaskExecutor
+    from gpsfm_colmap.controllers.cluster_local import LocalDaskCluster
 
-    job = _empty_job(4)
-    tasks = [ClusterTask(k, np.arange(3)) for k in range(1, 4)]
-    with ClusterPool(2, job) as pool:
-        pool.procs[0].kill()
-        pool.procs[0].wait()
-        out = pool.run(tasks)
-    assert sorted(out) == [1, 2, 3]
-    dead = [k for k, o in out.items() if o.error]
-    assert len(dead) <= 1 and all("worker" in out[k].error and out[k].retry for k in dead)
-    # the clusters the living worker ran: no model (the job has no data), and no error
-    assert all(o.model is None and not o.error for k, o in out.items() if k not in dead)
+    local = LocalDaskCluster(n_workers)
+    executor = DaskExecutor(local.address, job, local=local)
+    executor.client.wait_for_workers(n_workers, timeout=120)
+    executor._ready()
+    return local, executor
 
 
-def test_pool_skips_a_decision_its_task_did_not_ask_for():
+def test_a_local_cluster_skips_a_decision_its_task_did_not_ask_for():
     """``start`` hands one task to each worker and ``run`` refuses to go on before ``decide``;
-    a worker whose task ended before it asked for the decision (here: the job has no data, so
-    the cluster fails at once) skips the ``pp`` line and takes its next task.  (That a waiting
-    cluster gets the decision: test_partitioned_component_is_one_verified_model.)"""
-    from gpsfm_colmap.controllers.cluster_pool import ClusterPool, ClusterTask
+    a task that ended before it asked for the decision (here: the job has no data, so the
+    cluster fails at once) is simply done.  (That a waiting cluster gets the decision:
+    test_partitioned_component_is_one_verified_model.)"""
+    from gpsfm_colmap.controllers.cluster_executor import ClusterTask
 
-    job = _empty_job(5)
-    with ClusterPool(2, job) as pool:
-        left = pool.start([ClusterTask(k, np.arange(3), await_decision=True)
-                           for k in (1, 2, 3)])
+    local, executor = _local_executor(2, _empty_job(5))
+    with executor:
+        left = executor.start([ClusterTask(k, np.arange(3), await_decision=True)
+                               for k in (1, 2, 3)])
         assert [t.k for t in left] == [3]  # one task a worker
         with pytest.raises(RuntimeError, match="decide"):
-            pool.run([])
-        pool.decide(None)  # (no decision: each cluster would decide its own)
-        out = pool.run(left + [ClusterTask(4, np.arange(3))], timeout_s=60)
-        assert all(p.poll() is None for p in pool.procs)  # no worker choked on the line
+            executor.run([])
+        executor.decide(None)  # (no decision: each cluster would decide its own)
+        out = executor.run(left + [ClusterTask(4, np.arange(3))], timeout_s=60)
+        assert len(local.worker_pids()) == 2  # no worker choked
+        assert executor.rerun_elsewhere() == {}  # each started once
     assert sorted(out) == [1, 2, 3, 4]
     assert all(o.model is None and not o.error for o in out.values())
+    assert not local.worker_pids() and not Path(local._tmp.name).exists()  # nothing left
 
 
-def test_pool_gives_up_a_cluster_whose_worker_hangs():
-    """A worker that stops answering (here: SIGSTOP) is killed after the timeout; its cluster
-    is given up (not run again), the others finish on the other worker."""
+def test_a_local_cluster_gives_up_a_cluster_whose_worker_hangs():
+    """Workers that stop answering (here: SIGSTOP, both, so that each holds a task) hold their
+    tasks past the time limit: each task is given up (not run again: what hung there may hang
+    the mapper too) and its worker process killed; a task left when no worker is: not run."""
     import signal
 
-    from gpsfm_colmap.controllers.cluster_pool import ClusterPool, ClusterTask
+    from gpsfm_colmap.controllers.cluster_executor import ClusterTask
 
-    job = _empty_job(4)
-    tasks = [ClusterTask(k, np.arange(3)) for k in range(1, 4)]
-    with ClusterPool(2, job) as pool:
-        pool.procs[0].send_signal(signal.SIGSTOP)
-        out = pool.run(tasks, timeout_s=20.0)
-        assert pool.procs[0].poll() is not None  # killed
+    local, executor = _local_executor(2, _empty_job(4))
+    with executor:
+        stopped = local.worker_pids()
+        for pid in stopped:
+            os.kill(pid, signal.SIGSTOP)
+        out = executor.run([ClusterTask(k, np.arange(3)) for k in range(1, 4)],
+                           timeout_s=10.0)
+        time.sleep(1.0)
+        assert not set(stopped) & set(local.worker_pids())  # killed
     assert sorted(out) == [1, 2, 3]
-    hung = [k for k, o in out.items() if o.error]
-    assert hung == [1] and "no answer within 20 s" in out[1].error
-    assert not out[1].retry  # (a hang is not run again in the parent)
-    assert all(o.model is None and not o.error for k, o in out.items() if k != 1)
+    assert all("no answer within 10 s" in out[k].error and not out[k].retry for k in (1, 2))
+    assert "no worker left" in out[3].error
+
+
+def test_a_local_worker_lost_mid_run_costs_only_its_cluster(partitioned_run, monkeypatch,
+                                                            caplog):
+    """A local worker process killed (SIGKILL) while its cluster runs: Dask runs that cluster
+    again on the other worker, the model is the one of the run without the fault, and the
+    summary names the cluster that was run again."""
+    import logging
+    import signal
+
+    from distributed import Client
+
+    from gpsfm_colmap.controllers import cluster_local, partitioned
+    from gpsfm_colmap.controllers.cluster_dask import START_TOPIC, _worker_pids
+    from gpsfm_colmap.controllers.demo import make_demo_database
+    from gpsfm_colmap.controllers.mapper import MapperOptions, run_mapper
+    from gpsfm_colmap.report import log_summary
+
+    clusters: list = []
+    init = cluster_local.LocalDaskCluster.__init__
+
+    def recording_init(self, *args, **kwargs):
+        init(self, *args, **kwargs)
+        clusters.append(self)
+
+    inner = partitioned.reconstruct_cluster
+    killed: list[int] = []
+
+    def first_kills_a_worker(k, *args, **kwargs):
+        """(the first cluster, here: once both workers have started theirs, one is killed)"""
+        with Client(clusters[0].address, set_as_default=False) as c:
+            for _ in range(600):
+                starts = [m for _, m in c.get_events(START_TOPIC)]
+                if len(starts) >= 2:
+                    break
+                time.sleep(0.1)
+            assert len(starts) >= 2, "the workers did not start their clusters"
+            pids = c.run_on_scheduler(_worker_pids)
+            victim = starts[0]
+            os.kill(pids[victim["worker"]], signal.SIGKILL)
+            killed.append(victim["k"])
+        return inner(k, *args, **kwargs)
+
+    monkeypatch.setattr(cluster_local.LocalDaskCluster, "__init__", recording_init)
+    monkeypatch.setattr(partitioned, "reconstruct_cluster", first_kills_a_worker)
+    with tempfile.TemporaryDirectory() as d:
+        make_demo_database(Path(d) / "database.db", num_images=24, seed=0)
+        options = MapperOptions(cluster_workers=2, num_threads=2, partition=PartitionOptions(
+            leaf_max_num_images=8, image_overlap=6))
+        result = run_mapper(Path(d) / "database.db", options)
+    (m,) = result.models
+    (k,) = killed
+    assert m.cluster_stage.rerun_elsewhere == {k: 2}
+    with caplog.at_level(logging.INFO, logger="gpsfm_colmap"):
+        log_summary(result)
+    assert f"cluster {k + 1}: its worker was lost, run again on another worker" in caplog.text
+    (ref,) = partitioned_run[0].models
+    for ca, cb in zip(m.clusters, ref.clusters, strict=True):  # each cluster's model: the same
+        a, b = ca.reconstruction, cb.reconstruction
+        assert sorted(a.reg_image_ids()) == sorted(b.reg_image_ids())
+        for i in a.reg_image_ids():
+            pa, pb = a.image(i).cam_from_world(), b.image(i).cam_from_world()
+            assert np.array_equal(pa.rotation.quat, pb.rotation.quat)
+            assert np.array_equal(pa.translation, pb.translation)
+    a, b = m.reconstruction, ref.reconstruction  # (merged and refined on two threads: Ceres')
+    assert sorted(a.reg_image_ids()) == sorted(b.reg_image_ids())
+    for i in a.reg_image_ids():
+        pa, pb = a.image(i).cam_from_world(), b.image(i).cam_from_world()
+        assert np.allclose(pa.rotation.quat, pb.rotation.quat, atol=1e-7)
 
 
 @pytest.mark.parametrize("calibrate_once", [False, True])

@@ -23,8 +23,11 @@ job, which ``decide`` sets.
 
 from __future__ import annotations
 
+import os
 import pickle
+import signal
 import tempfile
+import threading
 import time
 import uuid
 from pathlib import Path
@@ -42,6 +45,12 @@ from .plan import ClusterDecision
 
 #: Seconds to reach the scheduler before the run gives up on it.
 CONNECT_TIMEOUT_S = 30.0
+#: Seconds for a first worker to take the job's data.
+SCATTER_TIMEOUT_S = 120.0
+#: The scheduler's event topic of the clusters' starts ({"job", "k", "worker"} each).
+START_TOPIC = "gpsfm-colmap-cluster-start"
+#: Times a task is handed out when the job's data it needs was lost with a worker.
+MAX_SUBMITS = 3
 #: The decision a run sets when it ends without one (an error, Ctrl-C): the tasks waiting
 #: for it end instead of holding their worker.
 ABANDONED = "abandoned"
@@ -78,40 +87,74 @@ def _run_on_worker(job_id: str, job: ClusterJob, task: ClusterTask) -> tuple:
     return worker.run_cluster_task(job_id, job, task)
 
 
+def _worker_pids(dask_scheduler: Any) -> dict[str, int]:
+    """Worker address -> its process id, run on the scheduler (``scheduler_info`` does not
+    carry the pids)."""
+    return {addr: ws.pid for addr, ws in dask_scheduler.workers.items()}
+
+
 # -- on the driver ------------------------------------------------------------------------------
 class DaskExecutor:
-    """The clusters of one component on the Dask cluster at ``address``; a context manager.
-    Raises OSError when the scheduler cannot be reached or has no worker."""
+    """The clusters of one component on the Dask cluster at ``address`` (a running one, or a
+    :class:`~gpsfm_colmap.controllers.cluster_local.LocalDaskCluster` given as ``local``,
+    which this executor then ends with itself); a context manager.  Raises OSError when the
+    scheduler cannot be reached or has no worker.
 
-    def __init__(self, address: str, job: ClusterJob, max_workers: int | None = None) -> None:
+    At most one task per worker is in flight (the next is handed out when one ends), so the
+    clusters start in their order, each on a free worker at once, and a task's time limit
+    counts from its hand-over (for a task of ``start``, from ``decide``).  The job is
+    scattered in the background: the workers of a local cluster connect while the first
+    cluster runs here."""
+
+    def __init__(self, address: str, job: ClusterJob, max_workers: int | None = None,
+                 local: Any = None) -> None:
         from distributed import Client, Variable
 
+        self.local = local
         try:
             self.client = Client(address, timeout=CONNECT_TIMEOUT_S, set_as_default=False)
         except (OSError, TimeoutError) as e:
+            if local is not None:
+                local.close()
             raise OSError(f"cannot reach the Dask scheduler at {address}: {e}") from None
         try:
-            n = len(self.client.scheduler_info()["workers"])
-            if n == 0:
-                self.client.wait_for_workers(1, timeout=CONNECT_TIMEOUT_S)
+            if local is not None:  # (its workers are starting: not waited for)
+                n = local.n_workers
+            else:
                 n = len(self.client.scheduler_info()["workers"])
+                if n == 0:
+                    self.client.wait_for_workers(1, timeout=CONNECT_TIMEOUT_S)
+                    n = len(self.client.scheduler_info()["workers"])
             self.workers = n if max_workers is None else max(1, min(n, max_workers))
             self.threads = job.threads
             self.job_id = uuid.uuid4().hex
+            data = pickle.dumps(job, protocol=pickle.HIGHEST_PROTOCOL)
             #: What each worker receives once (the job, pickled), in bytes.
-            self.job_bytes = len(pickle.dumps(job, protocol=pickle.HIGHEST_PROTOCOL))
-            # (hash=False: a key of its own, not one derived from the content, so another
-            # run's clean-up cannot take this run's data)
-            self._job = self.client.scatter(job, broadcast=True, hash=False)
+            self.job_bytes = len(data)
             self._decision = Variable(f"gpsfm-pp-{self.job_id}", client=self.client)
         except BaseException:
-            self.client.close()
+            self._end_client()
             raise
-        self._futures: dict[int, Any] = {}
+        self._futures: dict[int, Any] = {}  # k -> future, in flight
+        self._tasks: dict[int, ClusterTask] = {}  # k -> its task (to hand out again)
+        self._submits: dict[int, int] = {}  # k -> times handed out
+        self._data = data  # (the job, to scatter again if every copy on the workers is lost)
+        self._since: dict[int, float] = {}  # k -> when its time limit began (None: waits)
+        self._awaiting: set[int] = set()
         self._decided = False
-        self.timeout_s = job.options.cluster_timeout_s or None
-        logger.info("clusters on the Dask scheduler %s (%d worker(s); %.1f MB of data sent "
-                    "to each)", address, n, self.job_bytes / 1e6)
+        self._given_up = 0  # tasks given up on a hung worker (each holds that worker)
+        self._job: Any = None
+        self._pending: list[ClusterTask] = []
+        self._setup_error: BaseException | None = None
+        self._lock = threading.Lock()
+        self._setup = threading.Thread(target=self._scatter, args=(data,), daemon=True,
+                                       name="gpsfm-dask-scatter")
+        self._setup.start()
+        logger.info("clusters 2-%d on %s: %d worker(s) of %d thread(s), %.1f MB of data "
+                    "sent to each", job.n_clusters,
+                    "worker processes here (a local Dask cluster)" if local is not None
+                    else f"the Dask scheduler {address}", n, job.threads,
+                    self.job_bytes / 1e6)
 
     def __enter__(self) -> "DaskExecutor":
         return self
@@ -119,48 +162,157 @@ class DaskExecutor:
     def __exit__(self, *exc: object) -> None:
         self.close(kill=exc[0] is not None)
 
+    # -- the job's data, in the background ---------------------------------------------------
+    def _scatter(self, data: bytes) -> None:
+        try:  # (``scatter`` waits for a first worker; a later one fetches it from a peer)
+            job = self.client.scatter(pickle.loads(data), broadcast=True, hash=False,
+                                      timeout=SCATTER_TIMEOUT_S)
+            # (hash=False: a key of its own, not one derived from the content, so another
+            # run's clean-up cannot take this run's data)
+            with self._lock:
+                self._job = job
+                for t in self._pending:
+                    self._submit(t)
+                self._pending.clear()
+        except BaseException as e:  # (raised by _ready, in the mapper's thread)
+            self._setup_error = e
+
+    def _ready(self) -> None:
+        self._setup.join()
+        if self._setup_error is not None:
+            raise self._setup_error
+
     def _submit(self, task: ClusterTask) -> None:
-        self._futures[task.k] = self.client.submit(
-            _run_on_worker, self.job_id, self._job, task, key=f"gpsfm-cluster-{self.job_id}-"
-            f"{task.k}", pure=False)
+        """Hand ``task`` out (under the lock; before the job is scattered: when it is)."""
+        self._tasks[task.k] = task
+        if self._job is None:
+            self._pending.append(task)
+        else:
+            n = self._submits[task.k] = self._submits.get(task.k, 0) + 1
+            self._futures[task.k] = self.client.submit(
+                _run_on_worker, self.job_id, self._job, task,
+                key=f"gpsfm-cluster-{self.job_id}-{task.k}" + (f"-{n}" if n > 1 else ""),
+                pure=False)
+        self._since[task.k] = time.monotonic()
+        if task.await_decision:
+            self._awaiting.add(task.k)
 
     def start(self, tasks: list[ClusterTask]) -> list[ClusterTask]:
-        for t in tasks[: self.workers]:
-            self._submit(t)
+        with self._lock:
+            for t in tasks[: self.workers]:
+                self._submit(t)
         return list(tasks[self.workers:])
 
     def decide(self, test: ClusterDecision | None) -> None:
         self._decision.set(pickle.dumps(test, protocol=pickle.HIGHEST_PROTOCOL))
         self._decided = True
+        now = time.monotonic()
+        for k in self._awaiting:  # (their time limit counts from now)
+            self._since[k] = now
+        self._awaiting.clear()
 
     def run(self, tasks: list[ClusterTask],
             on_done: Callable[[int, ClusterOutcome], None] | None = None,
             timeout_s: float | None = None) -> dict[int, ClusterOutcome]:
-        if self._futures and not self._decided:
+        if self._awaiting and not self._decided:
             raise RuntimeError("decide() first: the started tasks wait for the decision")
+        self._ready()
         timeout_s = timeout_s or None  # (0: no limit)
-        for t in tasks:
-            self._submit(t)
+        todo = list(tasks)
         out: dict[int, ClusterOutcome] = {}
-        pending = dict(self._futures)
-        last = time.monotonic()
-        while pending:
+
+        def finished(k: int, o: ClusterOutcome) -> None:
+            out[k] = o
+            self._futures.pop(k, None)
+            if on_done is not None:
+                on_done(k, o)
+
+        while True:
+            with self._lock:
+                while todo and len(self._futures) < self.workers - self._given_up:
+                    self._submit(todo.pop(0))
+            if not self._futures:
+                break
             time.sleep(0.2)  # (a poll: distributed.wait would want a default client)
-            for k in [k for k, f in pending.items() if f.done()]:
-                out[k] = self._outcome(pending.pop(k))
-                last = time.monotonic()
-                if on_done is not None:
-                    on_done(k, out[k])
-            if pending and timeout_s is not None and time.monotonic() - last > timeout_s:
-                for k, f in pending.items():
-                    f.cancel()
-                    out[k] = ClusterOutcome(error=f"no answer within {timeout_s:.0f} s; given "
-                                                  "up")  # (not run again: it may hang here)
-                    if on_done is not None:
-                        on_done(k, out[k])
-                pending.clear()
-        self._futures.clear()
+            done = [k for k, f in self._futures.items() if f.done()]
+            if any(self._lost_job(self._futures[k]) for k in done):
+                self._scatter_again()
+            for k in done:
+                if self._lost_job(self._futures[k]) and self._submits[k] < MAX_SUBMITS:
+                    with self._lock:  # (its worker had not got the job: handed out again)
+                        self._submit(self._tasks[k])
+                    continue
+                finished(k, self._outcome(self._futures[k]))
+            now = time.monotonic()
+            for k in [k for k in self._futures
+                      if timeout_s is not None and now - self._since[k] > timeout_s]:
+                self._give_up(k)
+                finished(k, ClusterOutcome(error=f"no answer within {timeout_s:g} s; given "
+                                                 "up"))  # (not run again: it may hang here)
+            if self.local is not None and self._futures and not self.local.worker_pids():
+                for k in list(self._futures):  # every worker process is gone
+                    finished(k, ClusterOutcome(error="no worker process left", retry=True))
+            if self.workers - self._given_up <= 0:
+                break
+        for t in todo:  # every worker hung
+            finished(t.k, ClusterOutcome(error="no worker left (each held by a cluster "
+                                               "given up)"))
         return out
+
+    @staticmethod
+    def _lost_job(future: Any) -> bool:
+        """Whether ``future`` was cancelled because every copy of the job's data on the
+        workers was lost (a worker killed while the job was still being copied to the
+        others): the driver has the job, so the task can be handed out again."""
+        if future.status != "cancelled":
+            return False
+        try:
+            future.result(timeout=0)
+        except Exception as e:
+            return "lost dependencies" in str(e)
+        return False
+
+    def _scatter_again(self) -> None:
+        """The job's data to the workers again (its copies there are lost)."""
+        logger.info("the job's data was lost with a worker; sending it to the workers again")
+        with self._lock:
+            self._job = self.client.scatter(pickle.loads(self._data), broadcast=True,
+                                            hash=False, timeout=SCATTER_TIMEOUT_S)
+
+    def _give_up(self, k: int) -> None:
+        """Cancel task ``k`` (past its time limit); on a local cluster its worker process is
+        killed too (a hang there would hold a core), elsewhere the worker is left to it."""
+        future = self._futures[k]
+        pid = None
+        if self.local is not None:
+            try:
+                pids = self.client.run_on_scheduler(_worker_pids)
+                for addr, keys in self.client.processing().items():
+                    if future.key in keys:
+                        pid = pids.get(addr)
+            except Exception as e:  # pragma: no cover - a scheduler gone
+                logger.debug("which worker holds %s: %s", future.key, e)
+        future.cancel(force=True)
+        if pid is not None:
+            try:
+                os.kill(int(pid), signal.SIGKILL)
+            except OSError:  # pragma: no cover - it ended just now
+                pass
+        self._given_up += 1
+
+    def rerun_elsewhere(self) -> dict[int, int]:
+        """Cluster index -> how many times it was started, for the clusters Dask ran again
+        after their worker was lost (each run logs its start: ``log_event``)."""
+        try:
+            events = self.client.get_events(START_TOPIC)
+        except Exception as e:  # pragma: no cover - a scheduler gone
+            logger.debug("the workers' events: %s", e)
+            return {}
+        starts: dict[int, int] = {}
+        for _, msg in events:
+            if msg.get("job") == self.job_id:
+                starts[int(msg["k"])] = starts.get(int(msg["k"]), 0) + 1
+        return {k: n for k, n in sorted(starts.items()) if n > 1}
 
     @staticmethod
     def _outcome(future: Any) -> ClusterOutcome:
@@ -181,17 +333,26 @@ class DaskExecutor:
     def close(self, kill: bool = False) -> None:
         """Cancel what is left (nothing is left running on the workers for this run: a task
         that waits for the decision is woken by :data:`ABANDONED` and ends), forget the job's
-        data there and disconnect."""
+        data there and disconnect; a local cluster is ended."""
         try:
             if not self._decided:  # (left set: a task that reaches its wait later ends too)
                 self._decision.set(pickle.dumps(ABANDONED))
             elif not kill:
                 self._decision.delete()  # (every task has ended: none waits any more)
+            self._setup.join(timeout=SCATTER_TIMEOUT_S)
             if self._futures:
                 self.client.cancel(list(self._futures.values()), force=True)
                 self._futures.clear()
-            self.client.cancel([self._job], force=True)
+            if self._job is not None:
+                self.client.cancel([self._job], force=True)
         except Exception as e:  # pragma: no cover - a lost scheduler
             logger.debug("Dask clean-up: %s", e)
         finally:
+            self._end_client()
+
+    def _end_client(self) -> None:
+        try:
             self.client.close()
+        finally:
+            if self.local is not None:
+                self.local.close()

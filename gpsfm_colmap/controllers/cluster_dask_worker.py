@@ -10,8 +10,8 @@ import threading
 from pathlib import Path
 from typing import Any
 
-from ..log import StageTimer, quiet_pycolmap
-from .cluster_dask import ABANDONED, model_to_bytes
+from ..log import StageTimer, logger, quiet_pycolmap
+from .cluster_dask import ABANDONED, START_TOPIC, model_to_bytes
 from .cluster_executor import ClusterJob, ClusterTask
 from .partitioned import reconstruct_cluster
 from .plan import ClusterDecision, RunPlan
@@ -32,7 +32,12 @@ def _inputs_here(job_id: str, job: ClusterJob) -> Any:
             d.cleanup()
         _worker_dirs.clear()
         if job.database is not None:  # (inputs.database_copy is the driver's: not read here)
-            d = tempfile.TemporaryDirectory(prefix="gpsfm_worker_")
+            from distributed import get_worker
+
+            # (in the worker's own scratch folder, which Dask removes when the worker ends,
+            # and a local cluster's with its folder: a killed worker leaves nothing in /tmp)
+            d = tempfile.TemporaryDirectory(prefix="gpsfm_worker_",
+                                            dir=get_worker().local_directory)
             _worker_dirs.append(d)
             database = Path(d.name) / "database.db"
             database.write_bytes(job.database)
@@ -67,7 +72,14 @@ def run_cluster_task(job_id: str, job: ClusterJob, task: ClusterTask
             raise RuntimeError("the run ended before its cluster decision")
         return test
 
+    from distributed import get_worker
+
     with _worker_lock, quiet_pycolmap():
+        worker = get_worker()
+        # (each start is logged: a cluster started twice was run again after a lost worker)
+        worker.log_event(START_TOPIC, {"job": job_id, "k": int(task.k),
+                                       "worker": worker.address})
+        logger.setLevel(job.log_level)
         inputs = _inputs_here(job_id, job)
         timer = StageTimer()
         plan = RunPlan.resolve(job.options, job.threads).under(task.decision)

@@ -5,7 +5,8 @@ The mapper runs the first cluster itself while an executor starts on the next on
 wait, after their projective reconstruction, for the first cluster's decision (``decide``:
 its principal-point test and calibration); then ``run`` takes the rest, each on the first free
 worker.  A cluster whose worker died comes back with ``retry`` set and the mapper runs it
-itself.  controllers.cluster_pool is today's executor (worker processes on this machine).
+itself.  controllers.cluster_dask is the executor, on a Dask cluster: one of worker processes
+on this machine (controllers.cluster_local) or a running one (``scheduler_address``).
 """
 
 from __future__ import annotations

@@ -163,24 +163,26 @@ class MapperOptions:
     #: thread the model can differ between runs at rounding level (Ceres' threaded BA);
     #: ``num_threads = 1`` repeats exactly.
     num_threads: int = -1
-    #: A partitioned component's clusters after the first run in this many worker processes
-    #: side by side (controllers.cluster_pool; each with num_threads / workers threads);
-    #: ≤ 0: one per thread; 1: one after the other in this process.  The model does not
-    #: depend on it (each cluster's random seed is its own, and every cluster runs with a
-    #: worker's threads wherever it runs).
+    #: A partitioned component's clusters after the first run on a Dask cluster of this many
+    #: worker processes on this machine (controllers.cluster_local; each with num_threads /
+    #: workers threads, one cluster at a time); ≤ 0: one per thread; 1: one after the other
+    #: in this process.  The model does not depend on it (each cluster's random seed is its
+    #: own, and every cluster runs with a worker's threads wherever it runs).
     cluster_workers: int = 0
     #: A cluster whose worker has not answered within this many seconds (counted from when
     #: the task was handed over, or from the first cluster's decision it waited for) is given
-    #: up: the worker killed, the cluster's images placed by absolute pose like a failed
-    #: cluster's, so a hang costs this long, not the run.  Raise it together with
-    #: ``--leaf_max_num_images``.  The first cluster, which runs in this process, has no limit.
-    #: 0: no limit.
+    #: up: cancelled (a local worker process holding it is killed), the cluster's images
+    #: placed by absolute pose like a failed cluster's, so a hang costs this long, not the
+    #: run.  A worker lost mid-task is another matter: Dask runs its task again elsewhere.
+    #: Raise it together with ``--leaf_max_num_images``.  The first cluster, which runs in
+    #: this process, has no limit.  0: no limit.
     cluster_timeout_s: float = 600.0
     #: A running Dask scheduler (``tcp://HOST:PORT``: ``dask scheduler`` with ``dask worker``s,
     #: dask-jobqueue, Kubernetes) that runs the clusters after the first instead of worker
     #: processes here (controllers.cluster_dask; each cluster one at a time on a worker, with
     #: one thread).  Nothing of this machine's disk is read there: the component's data
-    #: travels with the job.  Empty: worker processes on this machine (``cluster_workers``).
+    #: travels with the job.  Empty: a Dask cluster of worker processes here
+    #: (``cluster_workers``).
     scheduler_address: str = ""
 
     def validate(self) -> None:

@@ -4,7 +4,7 @@
     fewest suspect and planar pairs first)
     -> every cluster as a component of its own                 controllers.component
        (the first here, self-calibrated; the others on an      controllers.cluster_executor,
-        executor's workers, each upgraded with the first       controllers.cluster_pool
+        executor's workers, each upgraded with the first       controllers.cluster_dask
         cluster's cameras and principal-point decision
         (calibrate once); a cluster whose worker died runs here)
     -> merge by the shared images                              estimators.cluster_merge
@@ -31,7 +31,6 @@ from ..log import StageTimer, logger, progress
 from ..processors.partition import Cluster, calibrating_cluster_first, partition_view_graph
 from ..scene.view_graph import ViewGraph
 from .cluster_executor import ClusterExecutor, ClusterJob, ClusterOutcome, ClusterTask
-from .cluster_pool import ClusterPool
 from .component import AwaitDecision, component_problem, reconstruct_component
 from .finish import ComponentInputs, Start, finish, refine_and_verify
 from .plan import ClusterDecision, RunPlan, seed_pycolmap
@@ -142,40 +141,47 @@ def component_inputs(inputs: ComponentInputs, graph: ViewGraph) -> ComponentInpu
 
 def open_executor(n_clusters: int, inputs: ComponentInputs, graph: ViewGraph,
                   plan: RunPlan) -> ClusterExecutor | None:
-    """Workers for clusters 2, 3, ... (started now: their start-up overlaps the first
-    cluster), or None: the clusters run one after the other here."""
-    options = plan.options
-    if options.scheduler_address and n_clusters > 1:
-        from .cluster_dask import DaskExecutor
+    """Dask workers for clusters 2, 3, ... (started now: their start-up overlaps the first
+    cluster): the scheduler at ``scheduler_address``, else a local cluster of
+    ``cluster_workers`` worker processes (controllers.cluster_local); or None: the clusters
+    run one after the other here."""
+    from .cluster_dask import DaskExecutor
 
-        part = component_inputs(inputs, graph)
-        database = None
-        if inputs.database_copy is not None:  # the component's own, to travel with the job
-            with tempfile.TemporaryDirectory(prefix="gpsfm_component_") as d:
-                database = write_sanitized_copy(part.data, Path(d) / "db.db").read_bytes()
-        try:  # (one thread a cluster: a Dask cluster grows by its workers)
-            return DaskExecutor(options.scheduler_address, ClusterJob(
-                part, graph, options, n_clusters, threads=1,
-                log_level=logger.getEffectiveLevel(), database=database))
+    options = plan.options
+    if n_clusters <= 1:
+        return None
+    local = None
+    if not options.scheduler_address:
+        workers = min(options.num_threads if options.cluster_workers <= 0
+                      else options.cluster_workers, n_clusters - 1)
+        if workers <= 1:
+            return None
+        threads = max(1, options.num_threads // workers)
+    else:  # (one thread a cluster: a Dask cluster grows by its workers)
+        threads = 1
+    part = component_inputs(inputs, graph)
+    database = None
+    if inputs.database_copy is not None:  # the component's own, to travel with the job
+        with tempfile.TemporaryDirectory(prefix="gpsfm_component_") as d:
+            database = write_sanitized_copy(part.data, Path(d) / "db.db").read_bytes()
+    job = ClusterJob(part, graph, options, n_clusters, threads=threads,
+                     log_level=logger.getEffectiveLevel(), database=database)
+    if options.scheduler_address:
+        try:
+            return DaskExecutor(options.scheduler_address, job)
         except (OSError, ValueError, TypeError) as e:  # (unreachable; a malformed address)
             raise ExecutorUnavailable(f"{e}; check --scheduler_address, or leave it out to run "
                                       "the clusters on this machine.") from None
-    workers = min(options.num_threads if options.cluster_workers <= 0
-                  else options.cluster_workers, n_clusters - 1)
-    if workers <= 1:
-        return None
     try:
-        pool = ClusterPool(workers, ClusterJob(
-            component_inputs(inputs, graph), graph, options, n_clusters,
-            threads=max(1, options.num_threads // workers),
-            log_level=logger.getEffectiveLevel()))
-    except (OSError, pickle.PicklingError, ValueError) as e:
+        from .cluster_local import LocalDaskCluster
+
+        local = LocalDaskCluster(workers, threads)
+        executor = DaskExecutor(local.address, job, local=local)
+    except (OSError, RuntimeError, pickle.PicklingError, ValueError) as e:
         logger.warning("no worker processes (%s: %s); the clusters run one after the other "
                        "here", type(e).__name__, e)
         return None
-    logger.info("clusters 2-%d on %d worker processes (%d thread(s) each)", n_clusters,
-                workers, pool.threads)
-    return pool
+    return executor
 
 
 def cluster_stage(clusters: list[Cluster], inputs: ComponentInputs, graph: ViewGraph,
@@ -194,6 +200,7 @@ def cluster_stage(clusters: list[Cluster], inputs: ComponentInputs, graph: ViewG
     models: list[ModelResult | None] = [None] * K
     errors: dict[int, str] = {}
     rerun: list[int] = []
+    elsewhere: dict[int, int] = {}
     # Focal-length priors for every camera (EXIF): the calibration is decided before any
     # cluster runs, and every cluster, the first too, is upgraded with it.
     prior = prior_calibration(inputs, graph, plan)
@@ -259,6 +266,9 @@ def cluster_stage(clusters: list[Cluster], inputs: ComponentInputs, graph: ViewG
                     errors[k] = o.error
             # A cluster whose worker process died (killed for memory, a crash) runs here.
             lost = rerun = sorted(k for k, o in outcomes.items() if o.retry)
+            if executor is not None:  # (Dask's own reruns on another worker)
+                elsewhere = {k: n for k, n in executor.rerun_elsewhere().items()
+                             if k not in lost}
         else:
             lost = list(range(1, K))
         for k in progress(lost, "clusters", unit="cluster"):
@@ -276,7 +286,7 @@ def cluster_stage(clusters: list[Cluster], inputs: ComponentInputs, graph: ViewG
     if pp_test is None:  # the first cluster with a test (each tested itself)
         pp_test = next((m.principal_points for m in models
                         if m is not None and m.principal_points is not None), None)
-    return ClusterStageResult(models, pp_test, errors, rerun, decision.calibration)
+    return ClusterStageResult(models, pp_test, errors, rerun, decision.calibration, elsewhere)
 
 
 #: A camera is calibrated by the first cluster when it has at least this many of its images

@@ -54,6 +54,9 @@ class ClusterStageResult:
     #: (calibrate once; None: each self-calibrated).  Which cluster took them: its
     #: ``upgrade.candidates[0].method`` starts with "known calibration".
     calibration: dict[int, np.ndarray] | None = None
+    #: Cluster index -> how many times it was started, for the clusters that Dask ran again
+    #: on another worker after theirs was lost (a killed worker, a lost node).
+    rerun_elsewhere: dict[int, int] = field(default_factory=dict)
 
 
 @dataclass

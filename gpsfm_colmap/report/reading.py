@@ -114,14 +114,17 @@ def projective_parts(m: ModelResult) -> list[tuple[Any, np.ndarray]]:
 
 
 def cluster_worker_notes(m: ModelResult) -> dict[int, str]:
-    """Cluster index -> what happened to its worker process, for the clusters of a
-    partitioned model whose worker gave no answer (it died: the cluster was run again in the
-    main process; it hung: the cluster was given up)."""
+    """Cluster index -> what happened to its worker, for the clusters of a partitioned model
+    whose worker was lost (Dask ran the cluster again on another worker) or gave no answer
+    (it died: the cluster was run again in the main process; it hung: the cluster was given
+    up)."""
     stage = m.cluster_stage
     if stage is None:
         return {}
     notes = {}
+    for k, n in sorted(stage.rerun_elsewhere.items()):
+        notes[k] = (f"its worker was lost, run again on another worker ({n} starts in all)")
     for k, why in sorted(stage.worker_errors.items()):
         notes[k] = why + (", run again in the main process" if k in stage.rerun_here else
                           ", given up")
-    return notes
+    return dict(sorted(notes.items()))

@@ -3,6 +3,7 @@
 
     python scripts/benchmarks/survey_benchmark.py --images 50 100 200 --csv survey.csv
     python scripts/benchmarks/survey_benchmark.py --strip --images 30 --csv strip.csv --keep work/
+    python scripts/benchmarks/survey_benchmark.py --images 1000 --mappers ours --dask_workers 2
 
 For each N: a survey of ~N images is generated (gpsfm_colmap.evaluation.survey: terrain with
 relief and buildings, oblique cameras on serpentine flight lines, or with ``--strip`` one
@@ -15,7 +16,10 @@ mapper: wall time of the child, peak memory (that child's maximum resident set, 
 /usr/bin/time), exit code, registered images of the largest model, and its accuracy against the
 truth (gpsfm_colmap.evaluation.compare_to_ground_truth: relative rotation error over all pairs,
 camera-centre error after a similarity alignment, in metres).  Our mapper's time per stage is
-parsed from its summary line on stderr.
+parsed from its summary line on stderr.  With ``--dask_workers N`` ours runs its clusters on a
+Dask scheduler and N single-threaded workers started for it on 127.0.0.1 (_common.DaskWorkers;
+as root each with a /tmp of its own, seeing none of the driver's files); the workers' peak
+memory and the data sent to each (from the mapper's log) are reported with it.
 
 The table goes to stdout, one CSV row per N to ``--csv``.  Children's logs are kept under
 ``--keep DIR`` (with the databases, truth and models); without it everything is temporary.
@@ -37,7 +41,7 @@ from pathlib import Path
 import numpy as np
 
 from gpsfm_colmap.evaluation.survey import SurveyConfig, make_survey
-from _common import pycolmap_mapper_command, run_child
+from _common import DaskWorkers, pycolmap_mapper_command, run_child
 
 MAPPERS = ("ours", "incremental", "global")
 
@@ -101,8 +105,21 @@ def run_mapper(name: str, db: Path, work: Path, gt, n_images: int, args, env) ->
         out.mkdir()
         cmd = pycolmap_mapper_command(name, db_copy, images, out, args.threads or 0)
     log = d / "log.txt"
-    r = run_child(cmd, log, args.timeout, env)
+    workers = None
+    if name == "ours" and args.dask_workers:
+        workers = DaskWorkers(d / "dask", args.dask_workers)
+        cmd += ["--scheduler_address", workers.address]
+    try:
+        r = run_child(cmd, log, args.timeout, env)
+    finally:
+        if workers is not None:
+            workers.close()
     text = log.read_text(errors="replace")
+    if workers is not None:
+        r["worker_maxrss_MB"] = workers.peak_MB
+        r["workers_isolated"] = workers.isolated
+        sent = re.search(r"([0-9.]+) MB of data sent to each", text)
+        r["job_MB_per_worker"] = float(sent.group(1)) if sent else np.nan
     r["mapper"] = name
     m = re.search(r"MAPPER_SECONDS ([0-9.]+)", text)
     stages = parse_stage_times(text) if name == "ours" else {}
@@ -161,6 +178,9 @@ def main(argv=None) -> int:
                     help="threads for every mapper (0: each library's default); also sets "
                          "OMP/OPENBLAS/MKL_NUM_THREADS for the children")
     ap.add_argument("--timeout", type=float, default=3600.0, help="seconds per mapper run")
+    ap.add_argument("--dask_workers", type=int, default=0,
+                    help="run ours's clusters on a Dask scheduler and this many workers "
+                         "started for it on 127.0.0.1")
     ap.add_argument("--tilt", dest="tilt_direction", default=None,
                     choices=["forward", "side", "mix", "nadir"],
                     help="tilt direction (default: forward on a grid, side on a strip)")
@@ -238,6 +258,13 @@ def main(argv=None) -> int:
                       f"median {_fmt(r['pos_median'])} max {_fmt(r['pos_max'])} m"
                       + (f"  [{r['error']}]" if r.get("error") else ""),
                       file=sys.stderr, flush=True)
+                if "worker_maxrss_MB" in r:
+                    print(f"[N={stats['images']}] {name}: driver peak {r['maxrss_MB']:.0f} MB, "
+                          "workers' peaks " + ", ".join(f"{v:.0f}" for v in
+                                                        r["worker_maxrss_MB"])
+                          + f" MB, {_fmt(r['job_MB_per_worker'])} MB of data sent to each"
+                          + ("" if r["workers_isolated"] else " (workers not isolated)"),
+                          file=sys.stderr, flush=True)
             rows.append(_csv_row(cfg, stats, res))
             all_results.append({"stats": stats, "results": res, "seed": seed})
             if args.keep:
@@ -291,6 +318,9 @@ def _csv_row(cfg: SurveyConfig, stats: dict, res: dict) -> dict:
         row[f"{name}_maxrss_MB"] = r["maxrss_MB"]
         if name != "ours":
             row[f"{name}_exit"] = r["exit"]
+        elif "worker_maxrss_MB" in r:
+            row["ours_worker_maxrss_MB"] = " ".join(f"{v:.0f}" for v in r["worker_maxrss_MB"])
+            row["ours_job_MB_per_worker"] = r["job_MB_per_worker"]
     return row
 
 
