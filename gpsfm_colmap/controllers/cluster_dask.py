@@ -2,7 +2,9 @@
 ClusterExecutor (controllers.cluster_executor) behind ``--scheduler_address tcp://HOST:PORT``.
 
 What crosses the network, and nothing else: the job (the component's images, keypoints, pairs,
-tracks, F's and the run's options) scattered once to every worker; per task, its cluster's
+tracks, F's and the run's options), pickled once, sent once to every worker as a worker plugin
+(:class:`JobData`: the scheduler hands it to every worker, those that join later or come back
+too, and a task depends on no data a lost worker could take with it); per task, its cluster's
 image ids and decision; back, the cluster's ModelResult with its
 reconstruction as the bytes of COLMAP's binary files.  A worker reads nothing of the driver's
 disk: pycolmap's track completion gets its database on the worker, written from the job's
@@ -26,12 +28,15 @@ from __future__ import annotations
 import os
 import pickle
 import signal
+import sys
 import tempfile
 import threading
 import time
 import uuid
 from pathlib import Path
 from typing import Any, Callable
+
+from distributed.diagnostics.plugin import WorkerPlugin
 
 from ..log import logger
 from .cluster_executor import (
@@ -45,12 +50,10 @@ from .plan import ClusterDecision
 
 #: Seconds to reach the scheduler before the run gives up on it.
 CONNECT_TIMEOUT_S = 30.0
-#: Seconds for a first worker to take the job's data.
-SCATTER_TIMEOUT_S = 120.0
+#: Seconds for the workers to take the job's data.
+SETUP_TIMEOUT_S = 120.0
 #: The scheduler's event topic of the clusters' starts ({"job", "k", "worker"} each).
 START_TOPIC = "gpsfm-colmap-cluster-start"
-#: Times a task is handed out when the job's data it needs was lost with a worker.
-MAX_SUBMITS = 3
 #: The decision a run sets when it ends without one (an error, Ctrl-C): the tasks waiting
 #: for it end instead of holding their worker.
 ABANDONED = "abandoned"
@@ -77,14 +80,42 @@ def model_from_bytes(m: Any, files: dict[str, bytes]) -> Any:
     return attach_reconstruction(m, rec)
 
 
-def _run_on_worker(job_id: str, job: ClusterJob, task: ClusterTask) -> tuple:
+#: On a worker: job id -> the job's pickled bytes (put there by :class:`JobData`).
+_JOBS: dict[str, bytes] = {}
+
+
+class JobData(WorkerPlugin):
+    """The job's data as a Dask worker plugin: every worker of the cluster gets it once when
+    it is registered, and so does every worker that connects later; unregistered (removed
+    from the workers) when the run's executor closes.  (A plugin, not ``scatter``: scattered
+    data lives on the workers it reached, so a worker lost before it was copied takes it with
+    it, and the scheduler sends tasks where the data is rather than to an idle worker.)"""
+
+    def __init__(self, job_id: str, data: bytes) -> None:
+        self.job_id, self.data = job_id, data
+        self.name = f"gpsfm-job-{job_id}"
+
+    def setup(self, worker: Any) -> None:
+        _JOBS[self.job_id] = self.data
+
+    def teardown(self, worker: Any) -> None:
+        _JOBS.pop(self.job_id, None)
+        here = sys.modules.get("gpsfm_colmap.controllers.cluster_dask_worker")
+        if here is not None:  # (the job unpickled there, and its database)
+            here.forget_job(self.job_id)
+
+
+def _run_on_worker(job_id: str, task: ClusterTask) -> tuple:
     """The task as a Dask worker runs it: controllers.cluster_dask_worker.run_cluster_task,
     imported there by name (that module imports the partitioned mapper, which imports this
     one)."""
     import importlib
 
     worker = importlib.import_module("gpsfm_colmap.controllers.cluster_dask_worker")
-    return worker.run_cluster_task(job_id, job, task)
+    data = _JOBS.get(job_id)
+    if data is None:
+        raise RuntimeError("this worker has not got the job's data")
+    return worker.run_cluster_task(job_id, data, task)
 
 
 def _worker_pids(dask_scheduler: Any) -> dict[str, int]:
@@ -103,7 +134,7 @@ class DaskExecutor:
     At most one task per worker is in flight (the next is handed out when one ends), so the
     clusters start in their order, each on a free worker at once, and a task's time limit
     counts from its hand-over (for a task of ``start``, from ``decide``).  The job is
-    scattered in the background: the workers of a local cluster connect while the first
+    sent in the background: the workers of a local cluster connect while the first
     cluster runs here."""
 
     def __init__(self, address: str, job: ClusterJob, max_workers: int | None = None,
@@ -136,19 +167,16 @@ class DaskExecutor:
             self._end_client()
             raise
         self._futures: dict[int, Any] = {}  # k -> future, in flight
-        self._tasks: dict[int, ClusterTask] = {}  # k -> its task (to hand out again)
-        self._submits: dict[int, int] = {}  # k -> times handed out
-        self._data = data  # (the job, to scatter again if every copy on the workers is lost)
         self._since: dict[int, float] = {}  # k -> when its time limit began (None: waits)
         self._awaiting: set[int] = set()
         self._decided = False
         self._given_up = 0  # tasks given up on a hung worker (each holds that worker)
-        self._job: Any = None
+        self._job: str | None = None  # the plugin's name, once every worker has the data
         self._pending: list[ClusterTask] = []
         self._setup_error: BaseException | None = None
         self._lock = threading.Lock()
-        self._setup = threading.Thread(target=self._scatter, args=(data,), daemon=True,
-                                       name="gpsfm-dask-scatter")
+        self._setup = threading.Thread(target=self._send_job, args=(data,), daemon=True,
+                                       name="gpsfm-dask-job")
         self._setup.start()
         logger.info("clusters 2-%d on %s: %d worker(s) of %d thread(s), %.1f MB of data "
                     "sent to each", job.n_clusters,
@@ -163,14 +191,17 @@ class DaskExecutor:
         self.close(kill=exc[0] is not None)
 
     # -- the job's data, in the background ---------------------------------------------------
-    def _scatter(self, data: bytes) -> None:
-        try:  # (``scatter`` waits for a first worker; a later one fetches it from a peer)
-            job = self.client.scatter(pickle.loads(data), broadcast=True, hash=False,
-                                      timeout=SCATTER_TIMEOUT_S)
-            # (hash=False: a key of its own, not one derived from the content, so another
-            # run's clean-up cannot take this run's data)
+    def _send_job(self, data: bytes) -> None:
+        try:
+            t0 = time.monotonic()
+            if self.local is not None:  # (its workers are starting: the plugin reaches
+                # those connected; the others get it when they connect)
+                self.client.wait_for_workers(1, timeout=SETUP_TIMEOUT_S)
+            plugin = JobData(self.job_id, data)
+            self.client.register_plugin(plugin, name=plugin.name)
+            logger.debug("the job's data on the workers after %.2f s", time.monotonic() - t0)
             with self._lock:
-                self._job = job
+                self._job = plugin.name
                 for t in self._pending:
                     self._submit(t)
                 self._pending.clear()
@@ -183,15 +214,13 @@ class DaskExecutor:
             raise self._setup_error
 
     def _submit(self, task: ClusterTask) -> None:
-        """Hand ``task`` out (under the lock; before the job is scattered: when it is)."""
-        self._tasks[task.k] = task
+        """Hand ``task`` out (under the lock; before the workers have the job: when they
+        have it)."""
         if self._job is None:
             self._pending.append(task)
         else:
-            n = self._submits[task.k] = self._submits.get(task.k, 0) + 1
             self._futures[task.k] = self.client.submit(
-                _run_on_worker, self.job_id, self._job, task,
-                key=f"gpsfm-cluster-{self.job_id}-{task.k}" + (f"-{n}" if n > 1 else ""),
+                _run_on_worker, self.job_id, task, key=f"gpsfm-cluster-{self.job_id}-{task.k}",
                 pure=False)
         self._since[task.k] = time.monotonic()
         if task.await_decision:
@@ -234,18 +263,14 @@ class DaskExecutor:
             if not self._futures:
                 break
             time.sleep(0.2)  # (a poll: distributed.wait would want a default client)
-            done = [k for k, f in self._futures.items() if f.done()]
-            if any(self._lost_job(self._futures[k]) for k in done):
-                self._scatter_again()
-            for k in done:
-                if self._lost_job(self._futures[k]) and self._submits[k] < MAX_SUBMITS:
-                    with self._lock:  # (its worker had not got the job: handed out again)
-                        self._submit(self._tasks[k])
-                    continue
+            for k in [k for k, f in self._futures.items() if f.done()]:
                 finished(k, self._outcome(self._futures[k]))
             now = time.monotonic()
-            for k in [k for k in self._futures
-                      if timeout_s is not None and now - self._since[k] > timeout_s]:
+            late = [k for k in self._futures
+                    if timeout_s is not None and now - self._since[k] > timeout_s]
+            if late:  # (a task that waited on its worker behind another: from its start)
+                self._clock_from_starts(late)
+            for k in [k for k in late if now - self._since[k] > timeout_s]:
                 self._give_up(k)
                 finished(k, ClusterOutcome(error=f"no answer within {timeout_s:g} s; given "
                                                  "up"))  # (not run again: it may hang here)
@@ -259,25 +284,20 @@ class DaskExecutor:
                                                "given up)"))
         return out
 
-    @staticmethod
-    def _lost_job(future: Any) -> bool:
-        """Whether ``future`` was cancelled because every copy of the job's data on the
-        workers was lost (a worker killed while the job was still being copied to the
-        others): the driver has the job, so the task can be handed out again."""
-        if future.status != "cancelled":
-            return False
+    def _clock_from_starts(self, ks: list[int]) -> None:
+        """Tasks ``ks``' time limits from when their workers started them, where that is
+        later than their hand-over (a scheduler may queue a task on a busy worker)."""
         try:
-            future.result(timeout=0)
-        except Exception as e:
-            return "lost dependencies" in str(e)
-        return False
-
-    def _scatter_again(self) -> None:
-        """The job's data to the workers again (its copies there are lost)."""
-        logger.info("the job's data was lost with a worker; sending it to the workers again")
-        with self._lock:
-            self._job = self.client.scatter(pickle.loads(self._data), broadcast=True,
-                                            hash=False, timeout=SCATTER_TIMEOUT_S)
+            events = self.client.get_events(START_TOPIC)
+        except Exception as e:  # pragma: no cover - a scheduler gone
+            logger.debug("the workers' events: %s", e)
+            return
+        wall, mono = time.time(), time.monotonic()
+        for stamp, msg in events:
+            k = int(msg.get("k", -1))
+            if msg.get("job") == self.job_id and k in ks and k not in self._awaiting:
+                started = mono - max(0.0, wall - float(stamp))  # (on this clock)
+                self._since[k] = max(self._since[k], started)
 
     def _give_up(self, k: int) -> None:
         """Cancel task ``k`` (past its time limit); on a local cluster its worker process is
@@ -339,12 +359,12 @@ class DaskExecutor:
                 self._decision.set(pickle.dumps(ABANDONED))
             elif not kill:
                 self._decision.delete()  # (every task has ended: none waits any more)
-            self._setup.join(timeout=SCATTER_TIMEOUT_S)
+            self._setup.join(timeout=SETUP_TIMEOUT_S)
             if self._futures:
                 self.client.cancel(list(self._futures.values()), force=True)
                 self._futures.clear()
-            if self._job is not None:
-                self.client.cancel([self._job], force=True)
+            if self._job is not None and self.local is None:  # (a local cluster ends now)
+                self.client.unregister_worker_plugin(self._job)
         except Exception as e:  # pragma: no cover - a lost scheduler
             logger.debug("Dask clean-up: %s", e)
         finally:

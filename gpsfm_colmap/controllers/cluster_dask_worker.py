@@ -19,14 +19,17 @@ from .plan import ClusterDecision, RunPlan
 #: One cluster at a time in a worker process (the seed and numba's thread pool are the
 #: process's), whatever the worker's thread count.
 _worker_lock = threading.Lock()
-#: job id -> the inputs with this worker's own database copy (written once per job).
-_worker_inputs: dict[str, Any] = {}
+#: job id -> (the job, its inputs with this worker's own database copy): unpickled and
+#: written once per job.
+_worker_jobs: dict[str, tuple[ClusterJob, Any]] = {}
 _worker_dirs: list[tempfile.TemporaryDirectory] = []
 
 
-def _inputs_here(job_id: str, job: ClusterJob) -> Any:
-    inputs = _worker_inputs.get(job_id)
-    if inputs is None:
+def _job_here(job_id: str, data: bytes) -> tuple[ClusterJob, Any]:
+    """The job (from the bytes the driver scattered: unpickled here once, not by Dask on
+    every transfer) and its inputs with a database of this worker's own."""
+    if job_id not in _worker_jobs:
+        job: ClusterJob = pickle.loads(data)
         database = None
         for d in _worker_dirs:  # (the last job's copy: one job at a time is kept)
             d.cleanup()
@@ -42,12 +45,20 @@ def _inputs_here(job_id: str, job: ClusterJob) -> Any:
             database = Path(d.name) / "database.db"
             database.write_bytes(job.database)
         inputs = dataclasses.replace(job.inputs, database_copy=database)
-        _worker_inputs.clear()  # (one job at a time is kept)
-        _worker_inputs[job_id] = inputs
-    return inputs
+        _worker_jobs.clear()  # (one job at a time is kept)
+        _worker_jobs[job_id] = (job, inputs)
+    return _worker_jobs[job_id]
 
 
-def run_cluster_task(job_id: str, job: ClusterJob, task: ClusterTask
+def forget_job(job_id: str) -> None:
+    """Drop the job ``job_id`` and its database here (its run has ended)."""
+    if _worker_jobs.pop(job_id, None) is not None:
+        for d in _worker_dirs:
+            d.cleanup()
+        _worker_dirs.clear()
+
+
+def run_cluster_task(job_id: str, data: bytes, task: ClusterTask
                      ) -> tuple[Any, dict[str, bytes] | None, dict[str, float]]:
     """One cluster on a Dask worker: (the ModelResult without its reconstruction, or None;
     the reconstruction's files; seconds per stage)."""
@@ -79,8 +90,8 @@ def run_cluster_task(job_id: str, job: ClusterJob, task: ClusterTask
         # (each start is logged: a cluster started twice was run again after a lost worker)
         worker.log_event(START_TOPIC, {"job": job_id, "k": int(task.k),
                                        "worker": worker.address})
+        job, inputs = _job_here(job_id, data)
         logger.setLevel(job.log_level)
-        inputs = _inputs_here(job_id, job)
         timer = StageTimer()
         plan = RunPlan.resolve(job.options, job.threads).under(task.decision)
         m = reconstruct_cluster(task.k, task.image_ids, job.n_clusters, inputs, job.graph,

@@ -87,6 +87,7 @@ class LocalDaskCluster:
     while the run goes on); :attr:`address` is the scheduler's."""
 
     def __init__(self, n_workers: int, threads: int = 1) -> None:
+        import dask
         from distributed import Scheduler, SpecCluster
 
         self.n_workers, self.threads = n_workers, threads
@@ -96,12 +97,15 @@ class LocalDaskCluster:
         worker = {"cls": WorkerProcess, "options": {"threads": threads,
                                                       "directory": directory}}
         try:
-            self.cluster = SpecCluster(
-                scheduler={"cls": Scheduler, "options": {
-                    "host": "127.0.0.1", "port": 0, "dashboard": False,
-                    "dashboard_address": None}},
-                workers={i: worker for i in range(n_workers)}, worker=worker,
-                silence_logs=DISTRIBUTED_LOG_LEVEL, name="gpsfm-colmap")
+            # One task on a single-threaded worker at a time, none queued behind it (Dask's
+            # default sends a second: a cluster would wait there while another worker idles).
+            with dask.config.set({"distributed.scheduler.worker-saturation": 1.0}):
+                self.cluster = SpecCluster(
+                    scheduler={"cls": Scheduler, "options": {
+                        "host": "127.0.0.1", "port": 0, "dashboard": False,
+                        "dashboard_address": None}},
+                    workers={i: worker for i in range(n_workers)}, worker=worker,
+                    silence_logs=DISTRIBUTED_LOG_LEVEL, name="gpsfm-colmap")
         except BaseException:
             self._tmp.cleanup()
             raise

@@ -31,7 +31,13 @@ def main(scheduler: str, directory: str, name: str) -> int:
     import asyncio
     import logging
 
+    import dask
     from distributed import Worker
+
+    # No dashboard here, so nothing to sample the running task's stack for (every 10 ms by
+    # default, under the GIL the cluster's Python code needs) or the machine's load for.
+    dask.config.set({"distributed.worker.profile.enabled": False,
+                     "distributed.admin.system-monitor.interval": "5s"})
 
     # (the package's __init__, imported with this, puts zlib before pycolmap; distributed
     # does not import pycolmap)
