@@ -10,6 +10,7 @@ import threading
 from pathlib import Path
 from typing import Any
 
+from ..estimators.linalg import BLASThreads
 from ..log import StageTimer, logger, quiet_pycolmap
 from .cluster_dask import ABANDONED, START_TOPIC, model_to_bytes
 from .cluster_executor import ClusterJob, ClusterTask
@@ -94,7 +95,11 @@ def run_cluster_task(job_id: str, data: bytes, task: ClusterTask
         logger.setLevel(job.log_level)
         timer = StageTimer()
         plan = RunPlan.resolve(job.options, job.threads).under(task.decision)
-        m = reconstruct_cluster(task.k, task.image_ids, job.n_clusters, inputs, job.graph,
-                                plan, timer, awaited if task.await_decision else None)
+        # (BLAS on the job's threads too: a ``dask worker`` started without
+        # OPENBLAS_NUM_THREADS has one BLAS thread per core, and several such workers on a
+        # node oversubscribe it; numba's pool is set by RunPlan.resolve)
+        with BLASThreads(job.threads):
+            m = reconstruct_cluster(task.k, task.image_ids, job.n_clusters, inputs, job.graph,
+                                    plan, timer, awaited if task.await_decision else None)
         files = model_to_bytes(m) if m is not None else None
         return m, files, timer.times

@@ -191,6 +191,13 @@ def _group_peak_MB(pgid: int) -> float:
     return peak
 
 
+#: A single-threaded worker's environment, as docs/distributed.md advises: one BLAS/OpenMP/
+#: numba thread, and no profiling of its tasks (for a dashboard nobody looks at here).
+WORKER_ENVIRONMENT = {"OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
+                      "MKL_NUM_THREADS": "1", "NUMBA_NUM_THREADS": "1",
+                      "DASK_DISTRIBUTED__WORKER__PROFILE__ENABLED": "False"}
+
+
 class DaskWorkers:
     """A ``dask scheduler`` and ``n`` ``dask worker`` processes (one thread each) on 127.0.0.1,
     each its own process group, logging to ``root``; a context manager.  :attr:`address` is
@@ -222,7 +229,8 @@ class DaskWorkers:
                            _fresh_tmp_lines() + "exec " + " ".join(cmd)]
                 self.workers.append(subprocess.Popen(
                     cmd, stdout=open(self.root / f"worker{k}.log", "w"),
-                    stderr=subprocess.STDOUT, start_new_session=True, cwd="/"))
+                    stderr=subprocess.STDOUT, start_new_session=True, cwd="/",
+                    env={**os.environ, **WORKER_ENVIRONMENT}))
             from distributed import Client
 
             with Client(self.address, timeout=60, set_as_default=False) as c:
