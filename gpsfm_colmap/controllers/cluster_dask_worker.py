@@ -4,6 +4,7 @@ from the job scattered to the worker, its database written there from the job's 
 from __future__ import annotations
 
 import dataclasses
+import os
 import pickle
 import tempfile
 import threading
@@ -51,6 +52,33 @@ def _job_here(job_id: str, data: bytes) -> tuple[ClusterJob, Any]:
     return _worker_jobs[job_id]
 
 
+#: glibc's malloc thresholds a worker resets when it was started with MALLOC_TRIM_THRESHOLD_
+#: (a ``dask worker``'s nanny sets 65536 for its worker process): with it set, glibc gives
+#: every block above 128 KiB its own mmap and every freed 64 KiB back to the system, so each of
+#: the clusters' numpy arrays is page-faulted in anew -- a cluster of a 1,000-image survey ran
+#: at half speed.  These are glibc's own dynamic thresholds' ceilings (mallopt's M_TRIM_THRESHOLD
+#: and M_MMAP_THRESHOLD).
+_MALLOC_THRESHOLDS = {-1: 64 << 20, -3: 32 << 20}
+_malloc_reset: list[bool] = []
+
+
+def _malloc_as_usual() -> None:
+    """Undo a MALLOC_TRIM_THRESHOLD_ of this process's environment (once; glibc only)."""
+    if _malloc_reset or "MALLOC_TRIM_THRESHOLD_" not in os.environ:
+        return
+    _malloc_reset.append(True)
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6")
+        for param, value in _MALLOC_THRESHOLDS.items():
+            libc.mallopt(param, value)
+        logger.debug("malloc thresholds reset (MALLOC_TRIM_THRESHOLD_ was %s)",
+                     os.environ["MALLOC_TRIM_THRESHOLD_"])
+    except (OSError, AttributeError):  # not glibc: nothing to undo
+        pass
+
+
 def forget_job(job_id: str) -> None:
     """Drop the job ``job_id`` and its database here (its run has ended)."""
     if _worker_jobs.pop(job_id, None) is not None:
@@ -91,6 +119,7 @@ def run_cluster_task(job_id: str, data: bytes, task: ClusterTask
         # (each start is logged: a cluster started twice was run again after a lost worker)
         worker.log_event(START_TOPIC, {"job": job_id, "k": int(task.k),
                                        "worker": worker.address})
+        _malloc_as_usual()
         job, inputs = _job_here(job_id, data)
         logger.setLevel(job.log_level)
         timer = StageTimer()
