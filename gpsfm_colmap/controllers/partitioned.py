@@ -18,7 +18,6 @@ from __future__ import annotations
 import dataclasses
 import logging
 import pickle
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -26,7 +25,6 @@ import numpy as np
 from ..errors import ExecutorUnavailable
 from ..estimators.cluster_merge import merge_clusters
 from ..estimators.kernels import set_num_threads
-from ..io.database import write_sanitized_copy
 from ..log import StageTimer, logger, progress
 from ..processors.partition import Cluster, calibrating_cluster_first, partition_view_graph
 from ..scene.view_graph import ViewGraph
@@ -160,10 +158,12 @@ def open_executor(n_clusters: int, inputs: ComponentInputs, graph: ViewGraph,
     else:  # (one thread a cluster: a Dask cluster grows by its workers)
         threads = 1
     part = component_inputs(inputs, graph)
-    database = None
-    if inputs.database_copy is not None:  # the component's own, to travel with the job
-        with tempfile.TemporaryDirectory(prefix="gpsfm_component_") as d:
-            database = write_sanitized_copy(part.data, Path(d) / "db.db").read_bytes()
+    # The run's private database copy travels with the job, the one the clusters run here
+    # complete their tracks from: a copy of only the component's part (fewer bytes) gave
+    # pycolmap's track completion other images and ids, and the workers' clusters other
+    # models than the same clusters run here (rotations apart by up to 1e-3 at 198 images).
+    database = (Path(inputs.database_copy).read_bytes() if inputs.database_copy is not None
+                else None)
     job = ClusterJob(part, graph, options, n_clusters, threads=threads,
                      log_level=logger.getEffectiveLevel(), database=database)
     if options.scheduler_address:
