@@ -6,15 +6,10 @@ only its tasks."""
 
 from __future__ import annotations
 
-import json
 import os
-import shutil
-import signal
 import subprocess
 import sys
-import tempfile
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -24,77 +19,16 @@ pytest.importorskip("distributed")
 from gpsfm_colmap.controllers.demo import make_demo_database  # noqa: E402
 from gpsfm_colmap.controllers.mapper import MapperOptions, run_mapper  # noqa: E402
 from gpsfm_colmap.evaluation import compare_to_ground_truth  # noqa: E402
+from gpsfm_colmap.evaluation.dask_nodes import DaskWorkers, can_isolate  # noqa: E402
 from gpsfm_colmap.processors.partition import PartitionOptions  # noqa: E402
 
 #: Workers in a mount namespace with a /tmp of their own (the driver's files out of sight).
-ISOLATED = (hasattr(os, "geteuid") and os.geteuid() == 0 and shutil.which("unshare")
-            is not None and subprocess.run(["unshare", "--mount", "true"],
-                                           capture_output=True).returncode == 0)
-
-
-def _fresh_tmp() -> str:
-    """Shell lines (in the worker's own mount namespace) that put an empty tmpfs on /tmp; a
-    Python environment that lives under /tmp (CI's venv) is bind-mounted back where it was,
-    so the worker still runs, while the driver's files stay out of sight."""
-    prefix = Path(sys.prefix).resolve()
-    tmp = Path(tempfile.gettempdir()).resolve()
-    if tmp not in prefix.parents:
-        return f"mount -t tmpfs none {tmp} && "
-    return (f"mount -t tmpfs none /mnt && mkdir /mnt/keep && mount --bind {prefix} /mnt/keep && "
-            f"mount -t tmpfs none {tmp} && mkdir -p {prefix} && "
-            f"mount --bind /mnt/keep {prefix} && ")
+ISOLATED = can_isolate()
 
 
 def _options(address: str = "") -> MapperOptions:
     return MapperOptions(num_threads=1, scheduler_address=address, partition=PartitionOptions(
         leaf_max_num_images=8, image_overlap=6))
-
-
-class DaskCluster:
-    """A scheduler and ``n`` workers (one thread each), each its own process group."""
-
-    def __init__(self, root: Path, n: int = 2) -> None:
-        self.root = root
-        file = root / "scheduler.json"
-        self.scheduler = subprocess.Popen(
-            [sys.executable, "-m", "distributed.cli.dask_scheduler", "--host", "127.0.0.1",
-             "--port", "0", "--no-dashboard", "--scheduler-file", str(file)],
-            stdout=open(root / "scheduler.log", "w"), stderr=subprocess.STDOUT,
-            start_new_session=True)
-        deadline = time.monotonic() + 60
-        while not file.exists() and time.monotonic() < deadline:
-            time.sleep(0.2)
-        time.sleep(0.3)
-        self.address = json.loads(file.read_text())["address"]
-        self.workers = [self._worker(k) for k in range(n)]
-        from distributed import Client
-
-        with Client(self.address, timeout=60, set_as_default=False) as c:
-            c.wait_for_workers(n, timeout=120)
-
-    def _worker(self, k: int) -> subprocess.Popen:
-        cmd = [sys.executable, "-m", "distributed.cli.dask_worker", self.address,
-               "--nthreads", "1", "--no-dashboard", "--memory-limit", "0",
-               "--local-directory", "/tmp/dask-worker"]
-        if ISOLATED:
-            cmd = ["unshare", "--mount", "--propagation", "private", "bash", "-c",
-                   _fresh_tmp() + "exec " + " ".join(cmd)]
-        # (from "/": the test's own folder may be under the /tmp the worker no longer sees,
-        # as a clone of CI's is, and a worker whose current folder is gone cannot start)
-        return subprocess.Popen(cmd, stdout=open(self.root / f"worker{k}.log", "w"),
-                                stderr=subprocess.STDOUT, start_new_session=True, cwd="/")
-
-    def kill_worker(self, k: int) -> None:
-        os.killpg(self.workers[k].pid, signal.SIGKILL)
-        self.workers[k].wait()
-
-    def close(self) -> None:
-        for p in self.workers + [self.scheduler]:
-            try:
-                os.killpg(p.pid, signal.SIGKILL)
-            except OSError:
-                pass
-            p.wait()
 
 
 @pytest.fixture(scope="module")
@@ -107,7 +41,7 @@ def scene(tmp_path_factory):
 
 @pytest.fixture
 def cluster(tmp_path):
-    c = DaskCluster(tmp_path)
+    c = DaskWorkers(tmp_path, 2)
     yield c
     c.close()
 

@@ -8,7 +8,9 @@ with known truth to measure it on.
 * :mod:`.synthetic`: projective cameras on a ring around points, their observations (the tests'
   scenes, ``scripts/benchmarks/bench_projective_ba.py``);
 * :mod:`.olsson`: the paper's Olsson-format ``.mat`` files read into the projective core's inputs
-  (``scripts/benchmarks/paper_table.py``, the tests).
+  (``scripts/benchmarks/paper_table.py``, the tests);
+* :mod:`.dask_nodes`: a Dask scheduler and workers emulated on 127.0.0.1, each worker with a /tmp
+  of its own (tests/test_dask.py, ``survey_benchmark.py --dask_workers``).
 
 In the package's layers it sits beside the pipeline, not in it: it imports only ``scene/`` (and
 the utilities), and only the top (``controllers/``, ``report``, ``cli.py``) imports it
