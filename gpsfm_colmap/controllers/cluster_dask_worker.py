@@ -1,5 +1,6 @@
 """A Dask worker's side of controllers.cluster_dask: one cluster of a partitioned component
-from the job scattered to the worker, its database written there from the job's data."""
+from the job the worker got once (cluster_dask.JobData), its database written there from
+the job's data."""
 
 from __future__ import annotations
 
@@ -28,7 +29,7 @@ _worker_dirs: list[tempfile.TemporaryDirectory] = []
 
 
 def _job_here(job_id: str, data: bytes) -> tuple[ClusterJob, Any]:
-    """The job (from the bytes the driver scattered: unpickled here once, not by Dask on
+    """The job (from the bytes the driver sent once: unpickled here once, not by Dask on
     every transfer) and its inputs with a database of this worker's own."""
     if job_id not in _worker_jobs:
         job: ClusterJob = pickle.loads(data)
